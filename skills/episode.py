@@ -79,13 +79,20 @@ class MeasureFold(FunnelsBehaviour):
         target = Target.model_validate(self.read("target")).pose()
         plans = FOLD_SEQUENCES[p.garment]
 
-        def step(o: Any, i: int) -> Any:
-            return plans[i](o.truth["keypoints"], p.lift) if i < len(plans) else None
+        # pybullet blows up on some four-layer folds (SIM_NOTES); a blow-up says nothing
+        # about the fold, so the reference is redone with a different lift.
+        errors = []
+        for lift in (p.lift, p.lift * 1.4, p.lift * 0.75):
+            def step(o: Any, i: int, lift: float = lift) -> Any:
+                return plans[i](o.truth["keypoints"], lift) if i < len(plans) else None
 
-        try:
-            reference = reference_fn(target, step)
-        except RuntimeError as exc:
-            raise SkillError(f"the reference fold failed: {exc}") from None
+            try:
+                reference = reference_fn(target, step)
+                break
+            except RuntimeError as exc:
+                errors.append(f"lift {lift:.2f}: {exc}")
+        else:
+            raise SkillError("the reference fold failed: " + "; ".join(errors))
         canonical = canonical_from_goal(truth["goal_vertices"], Pose2D(*truth["goal_pose"]))
         scale = canonical_scale(canonical)
         verts = np.asarray(truth["vertices"])[:, :2]

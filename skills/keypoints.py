@@ -89,7 +89,7 @@ def detect_keypoints(
     model: KeypointModel | None = None,
     template: GarmentTemplate | None = None,
     max_deviation: float = 0.2,
-    max_off_cloth: float = 0.03,
+    max_off_cloth: float = 0.07,
     min_iou: float = 0.6,
     min_confidence: float = 0.1,
 ) -> dict[str, Any]:
@@ -105,8 +105,10 @@ def detect_keypoints(
             given the others, as a fraction of the garment's size.
         max_off_cloth: farthest a detected keypoint may lie off the cloth mask (m), before
             it is moved onto the cloth. The template's corners are sharper than settled
-            cloth: up to 3.5 cm past a rounded cuff on canonical shirts, so 0.03 refused
-            1 of 24 unseen canonical shirts and 0.04 none (measured).
+            cloth: up to 3.5 cm past a rounded cuff on canonical shirts (0.03 refused 1 of
+            24 unseen ones), and a flung shirt's cuffs droop, leaving the template's sleeve
+            end up to 6 cm off the cloth (measured); the distance check still catches a
+            keypoint on the wrong part.
         min_iou: template: least IoU of the fitted outline with the cloth mask.
         min_confidence: learned: least mean heatmap confidence.
 
@@ -131,6 +133,8 @@ def detect_keypoints(
     template = template or GarmentTemplate(category)
     if detector == "truth":
         points = np.array([np.asarray(kp[n], dtype=np.float64) for n in names])
+        if _flipped(names, points, template):  # lying back up: name the sides as seen
+            points = points[[names.index(_twin(n)) for n in names]]
         raw = pixels = obs.camera.table_to_pixel(points)
         score = 1.0
     elif detector == "template":
@@ -182,7 +186,7 @@ class DetectKeypointsParams(BaseModel):
                                                      "skills/checkpoints/keypoints_{category}.pt)")
     max_deviation: float = Field(0.2, gt=0, description="largest distance of one keypoint from where the "
                                                         "template puts it given the others, x garment size")
-    max_off_cloth: float = Field(0.03, ge=0, description="farthest a detected keypoint may lie off the cloth (m)")
+    max_off_cloth: float = Field(0.07, ge=0, description="farthest a detected keypoint may lie off the cloth (m)")
     min_iou: float = Field(0.6, ge=0, le=1, description="template: least IoU of the fitted outline with the mask")
     min_confidence: float = Field(0.1, ge=0, le=1, description="learned: least mean heatmap confidence")
     keypoints: str = Output("{keypoints}", description="written: {category, detector, score, points {name: "
@@ -237,6 +241,24 @@ class DetectKeypoints(FunnelsBehaviour):
                           radii=0.01)
         self.feedback_message = f"{len(names)} {category} keypoints ({p.detector}, score {result['score']:.2f})"
         return Status.SUCCESS
+
+
+def _twin(name: str) -> str:
+    """``left_x`` <-> ``right_x``; names on the axis are their own twin."""
+    for a, b in (("left_", "right_"), ("right_", "left_")):
+        if name.startswith(a):
+            return b + name[len(a):]
+    return name
+
+
+def _flipped(names: tuple[str, ...], points: np.ndarray, template: GarmentTemplate) -> bool:
+    """Whether the true keypoints are all swapped left for right, as on a garment lying
+    back side up (a funnel may land it so: the reward counts the mirror as canonical)."""
+    try:
+        check_keypoints(names, points[:, :2], template.reference()[1])
+    except KeypointError as exc:
+        return "swapped" in str(exc)
+    return False
 
 
 def _metres_per_pixel(camera: CameraModel) -> float:

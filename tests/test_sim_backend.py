@@ -104,9 +104,11 @@ def test_backend_protocol_and_defaults(backend: SimBackend) -> None:
 
 def test_camera_mask_from_rgb_matches_the_true_mask(backend: SimBackend) -> None:
     backend.reset(make_task("pants", "easy", 1, 3, world=backend.world, gen=CHEAP))
-    for size in (128, 480):
+    # At the camera's 480 px the two agree to 0.98-0.99; at 128 px the renderers' different
+    # edge rasterisation is a larger share of the pants' thin legs (0.950-0.965 measured).
+    for size, least in ((480, 0.95), (128, 0.94)):
         obs = backend.observe(size)
-        assert iou(cloth_mask_from_rgb(obs.rgb), obs.truth["mask"]) >= 0.95
+        assert iou(cloth_mask_from_rgb(obs.rgb), obs.truth["mask"]) >= least, size
 
 
 def test_pick_place_moves_the_picked_vertex_to_the_place_point(backend: SimBackend) -> None:
@@ -131,6 +133,16 @@ def test_unreachable_action_fails_and_nothing_moves(backend: SimBackend) -> None
     assert m.poll() is MotionStatus.FAILURE and m.reason
     np.testing.assert_array_equal(backend.world.vertices(), v0)
     assert backend.time() == t0
+
+
+def test_nested_settings_from_a_tree_file_reach_the_world() -> None:
+    b = SimBackend(world={"material": {"friction": 0.3}, "table_friction": 0.9})
+    try:
+        assert b.world.config.material.friction == 0.3 and b.world.config.table_friction == 0.9
+    finally:
+        b.close()
+    with pytest.raises(TypeError, match="Material has no field.*frictoin"):
+        SimBackend(world={"material": {"frictoin": 0.3}})
 
 
 def test_cancelled_fling_leaves_a_valid_state(backend: SimBackend) -> None:
@@ -215,3 +227,40 @@ def test_ironing_stroke_and_per_tick_logging() -> None:
         no_iron.close()
     finally:
         b.close()
+
+
+def test_fling_raises_coverage_of_crumpled_shirts() -> None:
+    """The expert's aligned fling on 10 unseen crumpled shirts (240-vertex meshes, to keep
+    it to about a minute): coverage goes up on average and on most of them."""
+    from funnels.perception.metrics import coverage
+    from funnels.robots.base import Pose2D
+    from funnels.skills.policies.expert import ExpertPolicy
+
+    b = SimBackend(image_size=128, vertex_budget=240)
+    expert = ExpertPolicy()
+    before, after = [], []
+    try:
+        for seed in range(10):
+            b.reset(make_task("shirt", "hard", 100 + seed, seed, world=b.world, vertex_budget=240, gen=CHEAP))
+            obs = b.observe()
+            before.append(coverage(obs.truth["mask"], obs.truth["goal_mask"]))
+            refused: list = []  # as the skill does: a refused fling is re-planned or recentred first
+            for _ in range(5):
+                allowed = ("fling",) if not refused else ("fling", "pick_place")
+                action = expert.act(obs, Pose2D(0.0, 0.0, 0.0), primitives=allowed, refused=refused)
+                m = b.start(action)
+                ok = run(m, max_ticks=200) is MotionStatus.SUCCESS
+                if ok and isinstance(action, Fling):
+                    break
+                # A refusal or a detected blow-up (state restored) is retried, as the skill does.
+                assert ok or "infeasible" in m.reason or "blew up" in m.reason, m.reason
+                refused = [] if ok else refused + [action]
+                obs = b.observe()
+            else:
+                raise AssertionError(f"no fling ran on seed {seed}: {m.reason}")
+            obs = b.observe()
+            after.append(coverage(obs.truth["mask"], obs.truth["goal_mask"]))
+    finally:
+        b.close()
+    gains = np.array(after) - np.array(before)
+    assert gains.mean() > 0.1 and (gains > 0).sum() >= 8, (np.round(before, 2), np.round(after, 2))

@@ -14,6 +14,7 @@ Privileged ``Observation.truth`` keys: ``mask`` (H, W) bool, ``goal_mask``, ``ve
 from __future__ import annotations
 
 import dataclasses
+import typing
 from typing import Any
 
 import numpy as np
@@ -344,6 +345,13 @@ def _cfg(cls, value):
     if isinstance(value, cls):
         return value
     if isinstance(value, dict):
-        return cls(**value)
+        # Nested sub-configs (world.material, world.board) arrive as dicts from YAML too.
+        hints = typing.get_type_hints(cls)
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(value) - fields)
+        if unknown:
+            raise TypeError(f"{cls.__name__} has no field(s) {', '.join(unknown)} (known: {', '.join(sorted(fields))})")
+        return cls(**{k: _cfg(hints[k], v) if dataclasses.is_dataclass(hints[k]) and isinstance(v, dict) else v
+                      for k, v in value.items()})
     raise TypeError(f"expected {cls.__name__} or dict, got {type(value).__name__}")
 

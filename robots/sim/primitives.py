@@ -32,17 +32,23 @@ class FaultLimits:
     """What counts as a blown-up or lost cloth.
 
     Attributes:
-        max_speed: any vertex faster than this (m/s); flings move the cloth's free end
-            at 2-4 m/s, a blow-up throws vertices at tens of m/s.
+        max_speed: any vertex faster than this (m/s) for ``speed_steps`` steps in a row;
+            flings move the cloth's free end at 2-4 m/s, a blow-up throws vertices at tens
+            of m/s.
+        speed_steps: consecutive fast steps that make a blow-up: a folded shirt's four
+            layers pop single vertices to 15-18 m/s for one step and settle (measured),
+            which restoring the last good state would wrongly undo.
         max_stretch: any edge longer than this many times its rest length (normal local
             stretch reaches 1.7-2.2x near seams and grasps, and 5x next to a grasp
-            while a fling drags the cloth over the table; blow-ups 13x).
+            while a fling drags the cloth over the table, 8.5x while a fold carries the
+            top half over the bottom one; blow-ups 13x to thousands).
         off_table: how far (m) beyond the table edge a vertex may hang.
         min_z: any vertex below this height (m) fell off the table or through it.
     """
 
     max_speed: float = 15.0
-    max_stretch: float = 8.0
+    speed_steps: int = 4
+    max_stretch: float = 12.0
     off_table: float = 0.3
     min_z: float = -0.15
 
@@ -72,14 +78,18 @@ class ClothMonitor:
         self.mean_speed = 0.0
         self.settled = True
         self.last_good: np.ndarray | None = None
+        self._newer_good: np.ndarray | None = None
         self._since_good = 0
+        self._fast = 0
 
     def reset(self, positions: np.ndarray, settled: bool = True) -> None:
         self.prev = positions.copy()
         self.mean_speed = 0.0
         self.settled = settled
         self.last_good = positions.copy()
+        self._newer_good = positions.copy()
         self._since_good = 0
+        self._fast = 0
 
     def after_step(self, v: np.ndarray) -> str:
         """Update with the new positions; returns a fault description or ""."""
@@ -91,7 +101,8 @@ class ClothMonitor:
         self.prev = v
         lim = b.fault_limits
         vmax = float(speed.max())
-        if vmax > lim.max_speed:
+        self._fast = self._fast + 1 if vmax > lim.max_speed else 0
+        if self._fast >= lim.speed_steps:
             return f"the cloth blew up (a vertex moved at {vmax:.1f} m/s, limit {lim.max_speed})"
         e, rest = b.edges, b.rest_lengths
         stretch = float((np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) / rest).max())
@@ -105,8 +116,10 @@ class ClothMonitor:
         self.mean_speed += alpha * (float(speed.mean()) - self.mean_speed)
         self.settled = self.mean_speed < b.settle.mean_speed
         self._since_good += 1
-        if self._since_good >= 12:  # keep a recent good state (every 0.05 s)
-            self.last_good = v.copy()
+        if self._since_good >= 12 and not self._fast:  # keep a recent good state (every 0.05 s)
+            # Restore the one before: the latest may already hold the stress (layers
+            # pushed into each other) that blew up, and re-explodes at once (measured).
+            self.last_good, self._newer_good = self._newer_good, v.copy()
             self._since_good = 0
         return ""
 

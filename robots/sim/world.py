@@ -45,7 +45,8 @@ class Material:
     elastic_stiffness: float = 20.0
     damping_stiffness: float = 0.2
     bending_stiffness: float = 0.05
-    friction: float = 0.5
+    friction: float = 0.8
+    ironing_friction: float = 0.5  # at 0.8 the iron's stroke blew the cloth up (measured)
     repulsion_stiffness: float = 0.5
     self_collision: bool = True
 
@@ -70,6 +71,12 @@ class WorldConfig:
         board: the ironing board used by scenes that ask for one.
         iron_size: the iron's box (x, y, z) in metres.
         drop_height: height of the canonical mesh's back layer at load.
+        table_thickness: the table slab's thickness (m).
+        table_friction: the table's lateral friction; Bullet multiplies it with the
+            cloth's, and at 0.5 x 0.5 one pulled sleeve dragged the far half of a flat
+            shirt 6.6 cm (1.0 x 1.0: 0.3 cm, measured), which no real shirt on a table does.
+            The cloth's own friction also acts cloth on cloth, and at 1.0 four-layer folds
+            blew up: 0.8 x 1.25.
     """
 
     time_step: float = 1.0 / 240.0
@@ -79,6 +86,7 @@ class WorldConfig:
     iron_size: tuple[float, float, float] = (0.16, 0.09, 0.05)
     drop_height: float = 0.012
     table_thickness: float = 1.0
+    table_friction: float = 1.25
 
 
 class SimWorld:
@@ -121,6 +129,7 @@ class SimWorld:
         th = cfg.table_thickness
         table_shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[hx, hy, th / 2], physicsClientId=cid)
         self.table = p.createMultiBody(0, table_shape, basePosition=[0, 0, -th / 2], physicsClientId=cid)
+        p.changeDynamics(self.table, -1, lateralFriction=cfg.table_friction, physicsClientId=cid)
         self.scene = scene
         self.board = self.iron = None
         if scene == "ironing":
@@ -153,7 +162,7 @@ class SimWorld:
             springDampingAllDirections=0,
             springBendingStiffness=m.bending_stiffness,
             useSelfCollision=int(m.self_collision),
-            frictionCoeff=m.friction,
+            frictionCoeff=m.friction if scene == "table" else m.ironing_friction,
             collisionMargin=m.collision_margin,
             repulsionStiffness=m.repulsion_stiffness,
             physicsClientId=cid,

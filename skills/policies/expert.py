@@ -3,18 +3,19 @@
 It reads the true vertices (``Observation.truth``) and knows which vertex of the garment
 belongs where in the goal, so it can do what the learned policy has to infer from pixels:
 
-- **Aligned-Fling** while the garment is far from canonical (mask IoU below
-  ``pick_place_above``): grasp the two visible vertices whose canonical positions are
-  nearest the garment's top corners (shoulders, or waist corners for pants and skirts),
-  fling them to the target's shoulder width, and lay the garment down along the target's
-  heading with the grasp line released ``release_offset`` short of the goal line (the
-  cloth slides on after release). A flipped grasp lands the garment mirrored, which the
-  symmetric reward counts as canonical.
-- **Pick&place corrections** when close: pick the visible vertex with the largest misfit
-  to the goal (or its mirror, whichever fits better) and place it where it belongs, with
-  a low lift. Corrections smaller than ``min_correction`` are not worth the disturbance a
-  grasp causes (SIM_NOTES measured 0.7-7.7 cm placement error), so the expert flings
-  instead when nothing larger is left.
+- **Aligned-Fling** while the garment is crumpled (coverage below
+  ``pick_place_above_coverage``) or far from the target (IoU below ``fling_below_iou``):
+  grasp the two visible vertices, at least ``min_grasp_separation`` apart, whose canonical
+  positions are nearest the garment's top corners (shoulders, or waist corners for pants
+  and skirts), fling them to the target's shoulder width, and lay the garment down along
+  the target's heading with the grasp line released ``release_offset`` short of the goal
+  line (the cloth slides on after release). A flipped grasp lands the garment mirrored,
+  which the symmetric reward counts as canonical.
+- **Pick&place corrections** when close: shape first (the visible vertex farthest from
+  the best-aligned goal, moved to where that goal has it), then pose (a two-arm drag of
+  the whole garment onto the target). Corrections smaller than ``min_correction`` are not
+  worth the disturbance a grasp causes, so the expert flings instead when nothing larger
+  is left.
 - **Recentring**: when the backend refuses a fling (out of the arms' reach), one
   pick&place drags the garment towards the target first.
 
@@ -29,9 +30,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from funnels.perception.goal import canonical_from_goal, goal_vertices, rasterize_mask
-from funnels.perception.metrics import iou
+from funnels.perception.metrics import coverage, iou
 from funnels.perception.reward import mirrored_goal, rewards
-from funnels.robots.base import Action, Fling, Observation, PickPlace, Pose2D, require_truth
+from funnels.robots.base import Action, DualPickPlace, Fling, Observation, PickPlace, Pose2D, require_truth
 
 GRASP_PAIRS = (("left_shoulder", "right_shoulder"), ("left_waist", "right_waist"))
 
@@ -41,12 +42,23 @@ class ExpertPolicy:
 
     Args:
         pick_place_above: mask IoU above which corrections replace flings ("both" mode).
+        pick_place_above_coverage: coverage above which the garment counts as laid out
+            (a fling in this sim leaves 0.85-0.9, a crumpled shirt 0.5-0.65): corrections...
+        fling_below_iou: ... unless the IoU is below this (the garment lies far from the
+            target: only a fling moves it there whole).
         release_offset: metres before the goal's grasp line at which a fling releases.
         min_correction: smallest vertex misfit (m) a pick&place is spent on.
         lift: pick&place lift height (m); low, so the cloth does not tent and refold.
         fling_height: grasp height at the top of a fling (m).
         visible_tolerance: a vertex is visible when the depth image sees it within this (m).
         max_drag: the longest recentring drag when a fling is out of reach (m).
+        min_grasp_separation: fling grasps closer than this on the table would put the
+            two grippers into each other (m).
+        min_pose_correction: the largest vertex displacement (m) of the best-aligned goal
+            from the target worth a two-arm drag.
+        shape_first_above: shape misfits (m) above this (and above the pose error) are
+            fixed before the pose.
+        drag_lift: lift of the two-arm drag (m): low, so the garment slides, not folds.
     """
 
     name = "expert"
@@ -55,20 +67,32 @@ class ExpertPolicy:
         self,
         *,
         pick_place_above: float = 0.75,
-        release_offset: float = 0.06,
+        pick_place_above_coverage: float = 0.65,
+        fling_below_iou: float = 0.5,
+        release_offset: float = 0.15,
         min_correction: float = 0.03,
         lift: float = 0.10,
         fling_height: float = 0.7,
         visible_tolerance: float = 0.012,
         max_drag: float = 0.35,
+        min_grasp_separation: float = 0.15,
+        min_pose_correction: float = 0.05,
+        shape_first_above: float = 0.06,
+        drag_lift: float = 0.06,
     ) -> None:
         self.pick_place_above = pick_place_above
+        self.pick_place_above_coverage = pick_place_above_coverage
+        self.fling_below_iou = fling_below_iou
         self.release_offset = release_offset
         self.min_correction = min_correction
         self.lift = lift
         self.fling_height = fling_height
         self.visible_tolerance = visible_tolerance
         self.max_drag = max_drag
+        self.min_grasp_separation = min_grasp_separation
+        self.min_pose_correction = min_pose_correction
+        self.shape_first_above = shape_first_above
+        self.drag_lift = drag_lift
         self.last_info: dict[str, Any] = {}
 
     def act(self, obs: Observation, target: Pose2D, *, primitives: Sequence[str] = ("fling", "pick_place"),
@@ -81,8 +105,15 @@ class ExpertPolicy:
         visible = self.visible(obs, verts)
         if not visible.any():
             raise ValueError("no cloth vertex is visible to the camera")
-        mask_iou = iou(obs.truth["mask"], rasterize_mask(obs.camera, goal, obs.truth["triangles"]))
-        use_fling = "fling" in primitives and ("pick_place" not in primitives or mask_iou < self.pick_place_above)
+        goal_mask = rasterize_mask(obs.camera, goal, obs.truth["triangles"])
+        mask_iou = iou(obs.truth["mask"], goal_mask)
+        # Fling a crumpled or far-off garment; once a fling has laid it out near the target
+        # (coverage and IoU fair), what is left is local (a drooping sleeve, a folded
+        # corner, a few cm of pose): pick&place.
+        cover = coverage(obs.truth["mask"], goal_mask)
+        far = (cover < self.pick_place_above_coverage or mask_iou < self.fling_below_iou) \
+            and mask_iou < self.pick_place_above
+        use_fling = "fling" in primitives and ("pick_place" not in primitives or far)
         if not use_fling:
             action = self.correction(verts, goal, canonical, obs, visible, refused)
             if action is not None:
@@ -109,13 +140,7 @@ class ExpertPolicy:
         inward = min(0.04 * attempt, 0.4 * float(np.linalg.norm(anchors[1] - anchors[0])))
         centre = anchors.mean(0)
         anchors = anchors + (centre - anchors) / np.linalg.norm(centre - anchors, axis=1, keepdims=True) * inward
-        candidates = np.flatnonzero(visible)
-        grasps = []
-        for anchor in anchors:
-            d = np.linalg.norm(canonical[candidates, :2] - anchor, axis=1)
-            grasps.append(int(candidates[d.argmin()]))
-        if grasps[0] == grasps[1]:
-            raise ValueError("both fling grasps fell on the same vertex")
+        grasps = self.grasp_pair(verts, canonical, anchors, np.flatnonzero(visible))
         # The left arm stands at -x: give it the grasp nearer its side, or the arms would
         # cross. Which shoulder lands where then follows; a mirrored landing is canonical.
         if verts[grasps[0], 0] > verts[grasps[1], 0]:
@@ -134,24 +159,78 @@ class ExpertPolicy:
             width=width,
         )
 
+    def grasp_pair(self, verts: np.ndarray, canonical: np.ndarray, anchors: np.ndarray,
+                   candidates: np.ndarray) -> list[int]:
+        """The visible pair nearest (in the canonical garment) to the two anchors that lies
+        at least ``min_grasp_separation`` apart on the table: on a crumpled shirt the
+        shoulders often lie together, and two grippers that close collide."""
+        near = []
+        for anchor in anchors:
+            d = np.linalg.norm(canonical[candidates, :2] - anchor, axis=1)
+            order = np.argsort(d)[:40]
+            near.append((candidates[order], d[order]))
+        (ia, da), (ib, db) = near
+        apart = np.linalg.norm(verts[ia, None, :2] - verts[None, ib, :2], axis=2)
+        cost = da[:, None] + db[None, :]
+        cost[(apart < self.min_grasp_separation) | (ia[:, None] == ib[None, :])] = np.inf
+        if not np.isfinite(cost).any():
+            raise ValueError(f"no two visible grasp points near the garment's top corners lie "
+                             f"{self.min_grasp_separation * 100:.0f} cm apart")
+        a, b = np.unravel_index(np.argmin(cost), cost.shape)
+        return [int(ia[a]), int(ib[b])]
+
     def correction(self, verts: np.ndarray, goal: np.ndarray, canonical: np.ndarray, obs: Observation,
-                   visible: np.ndarray, refused: Sequence[Action]) -> PickPlace | None:
+                   visible: np.ndarray, refused: Sequence[Action]) -> Action | None:
+        """Shape first, then pose: a pick&place that moves the worst-placed visible vertex to
+        where the best-aligned goal has it (fixing a sleeve does not drag the garment
+        towards the target, which a single grasp cannot do without deforming it); once the
+        shape is right, a two-arm drag that slides the whole garment onto the target."""
         mirror_index = obs.truth.get("mirror_index")
         fit = rewards(verts, goal, canonical=canonical, mirror_index=mirror_index)
         if fit.mirrored:
             goal = mirrored_goal(goal, mirror_index=mirror_index)
-        misfit = np.linalg.norm(verts[:, :2] - goal[:, :2], axis=1)
-        misfit[~visible] = -1.0
-        order = np.argsort(-misfit)
+        aligned = fit.transform.apply(goal[:, :2])
+        shape = np.linalg.norm(verts[:, :2] - aligned, axis=1)
+        shape[~visible] = -1.0
+        pose = float(np.linalg.norm(aligned - goal[:, :2], axis=1).max())
         skip = {tuple(np.round(a.pick, 4)) for a in refused if isinstance(a, PickPlace)}
-        for i in order[: 20]:
-            if misfit[i] < self.min_correction:
-                return None
+        if pose >= self.min_pose_correction and (shape.max() < max(self.shape_first_above, pose)
+                                                 or any(isinstance(a, PickPlace) for a in refused)):
+            drag = self.rigid_drag(verts, goal, canonical, obs, visible, refused)
+            if drag is not None:
+                return drag
+        for i in np.argsort(-shape)[:20]:
+            if shape[i] < self.min_correction:
+                break
             pick = tuple(float(c) for c in verts[i])
             if tuple(np.round(pick, 4)) in skip:
                 continue
-            return PickPlace(pick=pick, place=(float(goal[i, 0]), float(goal[i, 1]), 0.0), lift=self.lift)
+            return PickPlace(pick=pick, place=(float(aligned[i, 0]), float(aligned[i, 1]), 0.0), lift=self.lift)
+        if pose >= self.min_pose_correction:
+            return self.rigid_drag(verts, goal, canonical, obs, visible, refused)
         return None
+
+    def rigid_drag(self, verts: np.ndarray, goal: np.ndarray, canonical: np.ndarray, obs: Observation,
+                   visible: np.ndarray, refused: Sequence[Action]) -> DualPickPlace | None:
+        """Both arms grasp the garment near its top corners and slide it onto the goal."""
+        if sum(isinstance(a, DualPickPlace) for a in refused) >= 2:
+            return None
+        ids = obs.truth.get("keypoint_ids", {})
+        pair = next((p for p in GRASP_PAIRS if p[0] in ids and p[1] in ids), None)
+        if pair is None:
+            return None
+        anchors = canonical[[ids[pair[0]], ids[pair[1]]], :2]
+        inward = 0.05 * (1 + sum(isinstance(a, DualPickPlace) for a in refused))
+        centre = anchors.mean(0)
+        anchors = anchors + (centre - anchors) / np.linalg.norm(centre - anchors, axis=1, keepdims=True) * inward
+        try:
+            i, j = self.grasp_pair(verts, canonical, anchors, np.flatnonzero(visible))
+        except ValueError:
+            return None
+        if verts[i, 0] > verts[j, 0]:
+            i, j = j, i
+        move = lambda k: (tuple(float(c) for c in verts[k]), (float(goal[k, 0]), float(goal[k, 1]), 0.0))  # noqa: E731
+        return DualPickPlace(left=move(i), right=move(j), lift=self.drag_lift)
 
     def recentre(self, verts: np.ndarray, target: Pose2D, visible: np.ndarray) -> PickPlace:
         """Pick the visible vertex nearest the arms' shared workspace (the table centre) and
