@@ -252,8 +252,8 @@ def test_fling_raises_coverage_of_crumpled_shirts() -> None:
                 ok = run(m, max_ticks=200) is MotionStatus.SUCCESS
                 if ok and isinstance(action, Fling):
                     break
-                # A refusal or a detected blow-up (state restored) is retried, as the skill does.
-                assert ok or "infeasible" in m.reason or "blew up" in m.reason, m.reason
+                # A refusal or a detected fault (state restored) is retried, as the skill does.
+                assert ok or "infeasible" in m.reason or "restored the last good state" in m.reason, m.reason
                 refused = [] if ok else refused + [action]
                 obs = b.observe()
             else:
