@@ -277,6 +277,7 @@ _BACKENDS: dict[str, str | BackendFactory] = {
     "null": NullBackend,
     "sim": "funnels.robots.sim.backend:SimBackend",
     "ur5": "funnels.robots.ur5.backend:UR5Backend",
+    "ur5-sim": "funnels.robots.ur5.sim_cell:SimulatedCellBackend",  # the UR5 code on simulated arms
 }
 
 

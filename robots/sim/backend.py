@@ -21,6 +21,7 @@ import numpy as np
 
 from ..base import (
     Action,
+    CameraModel,
     DoneMotion,
     DualPickPlace,
     Fling,
@@ -167,11 +168,12 @@ class SimBackend:
         self._clock = 0.0
         self._log_state()
 
-    def observe(self, image_size: int | None = None) -> Observation:
-        """Top-down RGB-D (``image_size`` px, default the backend's) plus privileged truth."""
+    def observe(self, image_size: int | None = None, camera: CameraModel | None = None) -> Observation:
+        """Top-down RGB-D (``image_size`` px, default the backend's; or through another
+        top-down ``camera``, as the UR5 backend's simulated cell does) plus privileged truth."""
         self._require_reset()
         n = int(image_size or self.image_size)
-        cam = make_camera(self.camera_config, n)
+        cam = camera or make_camera(self.camera_config, n)
         v = self.world.vertices()
         g = self.garment
         board = None
@@ -180,13 +182,17 @@ class SimBackend:
             board = (b.center, b.size, b.height)
         rgb, depth, mask = render(cam, v, g.triangles, g.face_layer, board)
         goal = self.task.goal_vertices()
-        if n not in self._goal_cache:
-            self._goal_cache[n] = render(cam, goal, g.triangles, g.face_layer)[2]
+        if camera is not None:
+            goal_mask = render(cam, goal, g.triangles, g.face_layer)[2]
+        else:
+            if n not in self._goal_cache:
+                self._goal_cache[n] = render(cam, goal, g.triangles, g.face_layer)[2]
+            goal_mask = self._goal_cache[n]
         gc = self.task.goal_canonical
         size = tuple(float(s) for s in (gc[:, :2].max(0) - gc[:, :2].min(0)))
         truth = dict(
             mask=mask,
-            goal_mask=self._goal_cache[n],
+            goal_mask=goal_mask,
             vertices=v,
             goal_vertices=goal,
             keypoints={k: v[i].copy() for k, i in g.keypoints.items()},

@@ -138,8 +138,7 @@ class ExpertPolicy:
         anchors = canonical[[ids[pair[0]], ids[pair[1]]], :2]
         # A refused fling (reach, clearance) retries with grasps moved inwards.
         inward = min(0.04 * attempt, 0.4 * float(np.linalg.norm(anchors[1] - anchors[0])))
-        centre = anchors.mean(0)
-        anchors = anchors + (centre - anchors) / np.linalg.norm(centre - anchors, axis=1, keepdims=True) * inward
+        anchors = _inwards(anchors, inward)
         grasps = self.grasp_pair(verts, canonical, anchors, np.flatnonzero(visible))
         # The left arm stands at -x: give it the grasp nearer its side, or the arms would
         # cross. Which shoulder lands where then follows; a mirrored landing is canonical.
@@ -221,8 +220,7 @@ class ExpertPolicy:
             return None
         anchors = canonical[[ids[pair[0]], ids[pair[1]]], :2]
         inward = 0.05 * (1 + sum(isinstance(a, DualPickPlace) for a in refused))
-        centre = anchors.mean(0)
-        anchors = anchors + (centre - anchors) / np.linalg.norm(centre - anchors, axis=1, keepdims=True) * inward
+        anchors = _inwards(anchors, inward)
         try:
             i, j = self.grasp_pair(verts, canonical, anchors, np.flatnonzero(visible))
         except ValueError:
@@ -254,3 +252,9 @@ class ExpertPolicy:
         cam_z = obs.camera.pose[2, 3]
         seen = obs.depth[rows, cols]
         return np.abs(seen - (cam_z - verts[:, 2])) < self.visible_tolerance
+
+
+def _inwards(anchors: np.ndarray, distance: float) -> np.ndarray:
+    """Both anchors moved ``distance`` towards their midpoint."""
+    centre = anchors.mean(0)
+    return anchors + (centre - anchors) / np.linalg.norm(centre - anchors, axis=1, keepdims=True) * distance

@@ -1,0 +1,84 @@
+"""The UR5 backend on the simulated cell: simulated controllers carry the pybullet
+grippers, the calibrated camera renders the sim, and a whole tree runs through it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import py_trees
+import pytest
+
+from test_ur5_support import write_config
+
+from funnels.behaviours import runner
+from funnels.behaviours.loader import load_tree
+from funnels.behaviours.tick_log import NullLog
+from funnels.robots.base import MotionStatus, PickPlace
+from funnels.robots.sim.backend import SimBackend
+from funnels.robots.ur5.config import load_config
+from funnels.robots.ur5.sim_cell import SimulatedCellBackend, write_sim_calibration
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[1]
+
+
+def cell_config(tmp: Path):
+    """The example robot config with simulated arms, calibrated to the sim's camera."""
+    cfg = load_config(write_config(tmp, driver="sim"))
+    write_sim_calibration(cfg)
+    return cfg
+
+
+def run(motion, max_polls: int = 600) -> MotionStatus:
+    for _ in range(max_polls):
+        status = motion.poll()
+        if status is not MotionStatus.RUNNING:
+            return status
+    raise AssertionError("motion did not end")
+
+
+def test_pick_place_through_the_ur5_backend_moves_the_simulated_cloth(tmp_path: Path) -> None:
+    sim = SimBackend(kind="canonical", seed=1)
+    cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
+    try:
+        cell.reset()
+        obs = cell.observe()
+        assert obs.rgb.shape == (240, 240, 3) and obs.truth is not None
+        i = sim.garment.keypoints["left_sleeve"]
+        pick = obs.truth["vertices"][i]
+        place = (float(pick[0]) - 0.1, float(pick[1]) + 0.1, 0.0)
+        m = cell.start(PickPlace(pick=tuple(float(c) for c in pick), place=place, lift=0.1))
+        assert run(m) is MotionStatus.SUCCESS, m.reason
+        moved = cell.observe().truth["vertices"][i]
+        assert np.linalg.norm(moved[:2] - np.array(place[:2])) < 0.03
+        assert cell.drivers["left"].commands or cell.drivers["right"].commands  # it went through the drivers
+    finally:
+        cell.close()
+        sim.close()
+
+
+def test_fold_shirt_tree_runs_through_the_ur5_backend_on_simulated_arms(tmp_path: Path) -> None:
+    """Every node of trees/fold_shirt.yaml runs through the UR5 backend (a canonical start,
+    so the funnel converges at once and the test stays short)."""
+    sim = SimBackend(kind="canonical", seed=1)
+    cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
+    py_trees.blackboard.Blackboard.storage.pop("/fold", None)  # no result left by another test
+    try:
+        result = runner.run(load_tree(REPO / "trees" / "fold_shirt.yaml"), cell, NullLog())
+    finally:
+        cell.close()
+        sim.close()
+    fold = py_trees.blackboard.Blackboard.storage.get("/fold")
+    assert fold is not None and "r_unf" in fold, result.reason  # funnel, keypoints, both folds, measure
+    grips = [c for c in cell.drivers["left"].commands if c[0] == "gripper"]
+    assert len(grips) >= 4  # two folds: grasp and release each
+
+
+def test_ur5_sim_backend_is_registered_and_refuses_real_drivers(tmp_path: Path) -> None:
+    from funnels.robots.base import make_backend
+
+    cfg = load_config(write_config(tmp_path, driver="rtde"))
+    write_sim_calibration(cfg)
+    with pytest.raises(ValueError, match="driver.type: sim"):
+        make_backend("ur5-sim", {"config": cfg, "sim": {"image_size": 64}})
