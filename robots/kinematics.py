@@ -254,6 +254,11 @@ class UR5Arm:
         cfg = self.config
         target = np.asarray(target, float)
         lo, hi = np.array(cfg.workspace_min), np.array(cfg.workspace_max)
+        if target[2] < lo[2]:  # the commonest bad target, and the one worth naming
+            return IKResult(q0 if q0 is not None else self.home_q, math.inf, 0.0, 0), (
+                f"{self.arm} arm: target {np.round(target, 3).tolist()} is below the table (the floor of the "
+                f"workspace is z = {lo[2]:g} m)"
+            )
         if np.any(target < lo) or np.any(target > hi):
             return IKResult(q0 if q0 is not None else self.home_q, math.inf, 0.0, 0), (
                 f"{self.arm} arm: target {np.round(target, 3).tolist()} is outside the workspace "

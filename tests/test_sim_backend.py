@@ -207,26 +207,43 @@ class _Log:
         pass
 
 
-def test_ironing_stroke_and_per_tick_logging() -> None:
+def _ironing_stroke() -> dict:
+    """The stroke of the ironing test, run in a fresh process (see below)."""
     b = SimBackend(image_size=64, scene="ironing")
     log = _Log()
     b.attach_log(log)
     try:
         b.reset(make_task("shirt", "canonical", 0, 0, world=b.world, scene="ironing", vertex_budget=240))
-        assert b.observe().rgb.shape == (64, 64, 3)
+        shape = b.observe().rgb.shape
         top = b.world.board_top()
         m = b.start(IronStroke(path=((0.0, 0.18, top), (0.3, 0.18, top))))
-        assert run(m) is MotionStatus.SUCCESS, m.reason
-        assert len(log.meshes) >= m.ticks and log.meshes[-1][0] == "world/cloth"
+        status = run(m)
         moved = np.abs(log.arm_states[len(log.arm_states) // 2]["right"] - log.arm_states[0]["right"]).max()
-        assert moved > 0.05  # the iron arm's joints were logged as it moved
-        assert np.all(np.isfinite(b.world.vertices()))
-        no_iron = SimBackend(image_size=32)
-        no_iron.reset(make_task("skirt", "canonical", 0, 0, world=no_iron.world, vertex_budget=240))
-        assert "no iron" in no_iron.start(IronStroke(path=((0, 0, 0), (0.1, 0, 0)))).reason
-        no_iron.close()
+        return dict(shape=shape, status=status.name, reason=m.reason, ticks=m.ticks, meshes=len(log.meshes),
+                    last=log.meshes[-1][0], moved=float(moved), finite=bool(np.all(np.isfinite(b.world.vertices()))))
     finally:
         b.close()
+
+
+def test_ironing_stroke_and_per_tick_logging() -> None:
+    # In a fresh process: pybullet keeps process-wide state that other tests' simulations
+    # change, and after them this stroke blew up (deterministically) where a fresh process
+    # runs it cleanly.
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        r = pool.apply(_ironing_stroke)
+    assert r["shape"] == (64, 64, 3)
+    assert r["status"] == "SUCCESS", r["reason"]
+    assert r["meshes"] >= r["ticks"] and r["last"] == "world/cloth"
+    assert r["moved"] > 0.05  # the iron arm's joints were logged as it moved
+    assert r["finite"]
+    no_iron = SimBackend(image_size=32)
+    try:
+        no_iron.reset(make_task("skirt", "canonical", 0, 0, world=no_iron.world, vertex_budget=240))
+        assert "no iron" in no_iron.start(IronStroke(path=((0, 0, 0), (0.1, 0, 0)))).reason
+    finally:
+        no_iron.close()
 
 
 def test_fling_raises_coverage_of_crumpled_shirts() -> None:

@@ -238,6 +238,21 @@ def test_a_refused_path_moves_nothing(sim) -> None:
     assert {a: len(moves(d)) for a, d in b.drivers.items()} == before
 
 
+@pytest.mark.parametrize("action, reason", [
+    (PickPlace(pick=(0.5, 0.6, 0.01), place=(0.3, 0.3, 0.01), arm="left"), "left arm"),  # beyond its reach
+    (PickPlace(pick=(-0.2, 0.0, -0.05), place=(-0.1, 0.1, 0.0), arm="left"), "below the table"),
+    (DualPickPlace(left=((0.02, 0.0, 0.01), (0.02, 0.1, 0.01)), right=((-0.02, 0.0, 0.01), (-0.02, 0.1, 0.01))),
+     "apart"),  # the arms would cross into each other
+])
+def test_each_kind_of_bad_path_is_refused_with_its_reason(sim, action, reason: str) -> None:
+    """Out of reach, below the table, arms into each other (the workspace box: below)."""
+    b, clock, _ = sim
+    m = b.start(action)
+    assert m.poll() is MotionStatus.FAILURE and reason in m.reason and "nothing moved" in m.reason, m.reason
+    clock.t += 5
+    assert not any(moves(d) for d in b.drivers.values())
+
+
 def test_workspace_box_from_the_config_is_enforced(tmp_path: Path) -> None:
     clock = FakeClock()
     cfg = calibrated_config(tmp_path, edit=lambda d: d["workspace"].update(max=[0.9, 0.8, 0.5]))

@@ -150,12 +150,14 @@ _SETTLED: dict[tuple, np.ndarray] = {}
 def settled_canonical(garment: Garment, world: SimWorld | None = None, gen: GenerationConfig | None = None) -> np.ndarray:
     """The canonical garment settled flat on the table, re-centred at the origin.
 
-    Cached per (category, seed, vertex count, material) for the life of the process.
+    Cached for the life of the process per garment, world config and settling settings
+    (a key without all of them handed one test the shape another test's settings made).
     """
     gen = gen or GenerationConfig()
     own = world is None
     world = world or SimWorld()
-    key = (garment.category, garment.seed, garment.n_vertices, repr(world.config.material), gen.settle_time)
+    key = (garment.category, garment.seed, garment.n_vertices, repr(world.config), gen.settle_time,
+           gen.settle_speed, gen.min_settle)
     try:
         if key not in _SETTLED:
             world.load(garment)

@@ -117,9 +117,14 @@ class SimWorld:
         from the loaded geometry) and moved afterwards, so every state shares the rest
         shape. Rebuilding also zeroes the velocities (pybullet cannot set them).
         """
-        p, cid, cfg = self.p, self.client, self.config
+        p, cfg = self.p, self.config
         if scene not in ("table", "ironing"):
             raise ValueError(f"unknown scene {scene!r} (known: table, ironing)")
+        # A fresh physics client per load: resetSimulation leaves deformable-world state
+        # behind, and a reused world grew slow (7 s -> over 14 min for one task) and
+        # blew up where a fresh one did not (measured); connecting costs milliseconds.
+        p.disconnect(physicsClientId=self.client)
+        self.client = cid = p.connect(p.DIRECT)
         p.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD, physicsClientId=cid)
         p.setGravity(0, 0, -9.81, physicsClientId=cid)
         p.setPhysicsEngineParameter(sparseSdfVoxelSize=0.25, physicsClientId=cid)
