@@ -9,6 +9,7 @@ import numpy as np
 import py_trees
 import pytest
 
+from test_sim_backend import run
 from test_ur5_support import write_config
 
 from funnels.behaviours import runner
@@ -28,14 +29,6 @@ def cell_config(tmp: Path):
     cfg = load_config(write_config(tmp, driver="sim"))
     write_sim_calibration(cfg)
     return cfg
-
-
-def run(motion, max_polls: int = 600) -> MotionStatus:
-    for _ in range(max_polls):
-        status = motion.poll()
-        if status is not MotionStatus.RUNNING:
-            return status
-    raise AssertionError("motion did not end")
 
 
 def test_pick_place_through_the_ur5_backend_moves_the_simulated_cloth(tmp_path: Path) -> None:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..base import Action, CameraModel, DoneMotion, MotionStatus, Observation
-from .backend import UR5Backend
+from .backend import UR5Backend, _as_config
 from .calibration import require_calibration
 from .camera import Frame, Intrinsics
 from .config import UR5Config
@@ -142,12 +142,7 @@ class SimulatedCellBackend(UR5Backend):
         self._t = 0.0
         self._grips = {a: False for a in ARMS}
         try:
-            cfg = config if isinstance(config, UR5Config) else None
-            if cfg is None:
-                from .config import load_config
-
-                cfg = load_config(config)
-                config_path = config_path or config
+            cfg = _as_config(config, config_path)  # as UR5Backend reads it (paths next to the file)
             wrong = [a for a in ARMS if getattr(cfg.arms, a).driver.type != "sim"]
             if wrong:  # before anything connects: a real controller is never contacted from here
                 raise ValueError(f"a simulated cell needs arms.{wrong[0]}.driver.type: sim, "
