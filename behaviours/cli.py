@@ -107,6 +107,23 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
     e.add_argument("--out", type=Path, help="results folder (default runs/eval-funnel-<time>)")
     e.set_defaults(func=cmd_eval_funnel)
+    f = esub.add_parser("fold", help="the folding table: fold success from the crumpled start, after flings, "
+                                     "after the funnel")
+    f.add_argument("--category", default="shirt", choices=["shirt", "pants"])
+    f.add_argument("--tasks", type=Path, required=True, help="task file from `funnels tasks generate`")
+    f.add_argument("--starts", default="crumpled,fling,funnel",
+                   help="comma-separated rows: crumpled (no unfolding), fling (flings only), funnel (full)")
+    f.add_argument("--policy", default="expert", help="unfolding policy: expert, or value_maps:CHECKPOINT")
+    f.add_argument("--steps", type=int, default=10, help="funnel actions at most (paper: 10)")
+    f.add_argument("--fling-steps", type=int, default=3, help="flings at most for the fling row")
+    f.add_argument("--detector", default="template", choices=["template", "learned", "truth"],
+                   help="keypoint detector the folds use")
+    f.add_argument("--n", type=int, help="only the first N tasks")
+    f.add_argument("--workers", type=int, default=2, help="parallel sim workers on Ray; 0: in this process")
+    f.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
+    f.add_argument("--images", action="store_true", help="also write before/after-fold camera images")
+    f.add_argument("--out", type=Path, help="results folder (default runs/eval-fold-<time>)")
+    f.set_defaults(func=cmd_eval_fold)
 
     p = sub.add_parser("train", help="train a learned model (funnel policy, keypoint detector)",
                        add_help=False)
@@ -264,7 +281,7 @@ def cmd_tasks_generate(args: argparse.Namespace) -> int:
         raise BadInput(f"--n {args.n}: expected at least 1 task")
     print(f"generating {args.n} {args.kind} {args.category} tasks ({args.split} split)...", file=sys.stderr)
     try:
-        tasks = generate_tasks(args.category, args.kind, args.split, args.n, seed=args.seed)
+        tasks = generate_tasks(args.category, args.kind, args.split, args.n, seed=args.seed, progress=True)
     except (KeyError, ValueError) as exc:
         raise BadInput(str(exc.args[0] if exc.args else exc)) from None
     path = save_tasks(tasks, args.out)
@@ -299,6 +316,30 @@ def cmd_eval_funnel(args: argparse.Namespace) -> int:
     print(f"{len(results) - len(failed)} episodes ({len(failed)} failed), "
           f"{time.monotonic() - start:.0f} s wall; results in {csv_path.parent}")
     return EXIT_FAILURE if len(failed) == len(results) else EXIT_SUCCESS
+
+
+def cmd_eval_fold(args: argparse.Namespace) -> int:
+    from funnels.skills import evaluate
+
+    if not args.tasks.is_file():
+        raise BadInput(f"{args.tasks}: task file not found (make one with `funnels tasks generate`)")
+    starts = [s.strip() for s in args.starts.split(",") if s.strip()]
+    unknown = [s for s in starts if s not in evaluate.FOLD_STARTS]
+    if unknown or not starts:
+        raise BadInput(f"--starts: expected some of {', '.join(evaluate.FOLD_STARTS)}, got {args.starts!r}")
+    out = args.out or Path("runs") / f"eval-fold-{time.strftime('%Y%m%d-%H%M%S')}"
+    start = time.monotonic()
+    results = evaluate.evaluate_fold(str(args.tasks), n=args.n, workers=args.workers, ray_address=args.ray_address,
+                                     starts=starts, policy=policy_spec(args.policy), steps=args.steps,
+                                     fling_steps=args.fling_steps, detector=args.detector,
+                                     backend={"category": args.category},
+                                     images=str((out / "images").resolve()) if args.images else None,
+                                     references=str((out / "references").resolve()))
+    print(evaluate.format_fold_table(evaluate.summarise_fold(results)))
+    broken = [r for r in results if r.error]
+    path = evaluate.write_fold_results(results, out)
+    print(f"{len(results)} folds ({len(broken)} broke), {time.monotonic() - start:.0f} s wall; results in {path.parent}")
+    return EXIT_FAILURE if len(broken) == len(results) else EXIT_SUCCESS
 
 
 def cmd_train(args: argparse.Namespace) -> int:

@@ -23,7 +23,7 @@ def task_file(folder: Path, category: str, kind: str, n: int, seed: int) -> str:
     path = folder / f"{category}_{kind}_test_{n}_s{seed}.npz"
     if not path.exists():
         print(f"generating {n} {kind} {category} tasks -> {path}", flush=True)
-        save_tasks(generate_tasks(category, kind, "test", n, seed=seed), path)
+        save_tasks(generate_tasks(category, kind, "test", n, seed=seed, progress=True), path)
     return str(path)
 
 

@@ -51,7 +51,7 @@ class PlanConfig:
     """
 
     travel_speed: float = 0.6
-    carry_speed: float = 0.35
+    carry_speed: float = 0.2
     lift_speed: float = 0.6
     approach: float = 0.08
     release_height: float = 0.02

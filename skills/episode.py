@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from funnels.behaviours.behaviour import FunnelsBehaviour, SkillError
 from funnels.behaviours.registry import Input, Output, register
 from funnels.perception.goal import canonical_from_goal
-from funnels.perception.reward import canonical_scale, mirrored_goal
+from funnels.perception.reward import canonical_scale, mirrored_goal, rewards
 from funnels.robots.base import Pose2D
 from funnels.skills.canonicalize import Target
 from funnels.skills.fold import FOLD_SEQUENCES
@@ -26,6 +26,31 @@ from funnels.skills.fold import FOLD_SEQUENCES
 FOLD_SUCCESS_THRESHOLD = 0.10
 """R_unf (normalised by sqrt(h*w)) under which a fold counts as a success; chosen from
 pictures of folds just inside and just outside it (see bench/fold_table.py)."""
+
+
+REFERENCE_LIFT = 0.12
+"""The reference fold's lift: the fold skills' default (FoldParams.lift)."""
+
+
+def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: float = REFERENCE_LIFT) -> np.ndarray:
+    """The ground-truth folded configuration: ``garment``'s fold sequence applied, by the
+    simulator, to the canonical garment at ``target`` (kept per process, see
+    :func:`funnels.robots.sim.reference.reference_configuration`).
+
+    pybullet blows up on some four-layer folds (docs/sim.md); a blow-up says nothing about
+    the fold, so the reference is redone with another lift.
+    """
+    plans = FOLD_SEQUENCES[garment]
+    errors = []
+    for attempt in (lift, lift * 1.4, lift * 0.75):
+        def step(o: Any, i: int, attempt: float = attempt) -> Any:
+            return plans[i](o.truth["keypoints"], attempt) if i < len(plans) else None
+
+        try:
+            return backend.reference_configuration(target, step, key=(garment, attempt))
+        except RuntimeError as exc:
+            errors.append(f"lift {attempt:.2f}: {exc}")
+    raise SkillError("the reference fold failed: " + "; ".join(errors))
 
 
 class ResetParams(BaseModel):
@@ -61,8 +86,8 @@ class MeasureFoldParams(BaseModel):
     target: Target = Input(Target(), description="the pose the garment was funnelled to")
     garment: Literal["shirt", "pants"] = Field("shirt", description="which fold sequence was applied")
     threshold: float = Field(FOLD_SUCCESS_THRESHOLD, gt=0, description="R_unf under which the fold succeeded")
-    lift: float = Field(0.12, gt=0, description="lift of the reference fold (as the fold skills')")
-    result: str = Output("{fold}", description="{success, r_unf, threshold}")
+    lift: float = Field(REFERENCE_LIFT, gt=0, description="lift of the reference fold (as the fold skills')")
+    result: str = Output("{fold}", description="{success, r_unf, r_ca, threshold}")
 
 
 @register("measure_fold", params=MeasureFoldParams)
@@ -77,30 +102,19 @@ class MeasureFold(FunnelsBehaviour):
         if reference_fn is None or "vertices" not in truth:
             raise SkillError("fold success needs the simulator's reference fold; this backend has none")
         target = Target.model_validate(self.read("target")).pose()
-        plans = FOLD_SEQUENCES[p.garment]
-
-        # pybullet blows up on some four-layer folds (SIM_NOTES); a blow-up says nothing
-        # about the fold, so the reference is redone with a different lift.
-        errors = []
-        for lift in (p.lift, p.lift * 1.4, p.lift * 0.75):
-            def step(o: Any, i: int, lift: float = lift) -> Any:
-                return plans[i](o.truth["keypoints"], lift) if i < len(plans) else None
-
-            try:
-                reference = reference_fn(target, step)
-                break
-            except RuntimeError as exc:
-                errors.append(f"lift {lift:.2f}: {exc}")
-        else:
-            raise SkillError("the reference fold failed: " + "; ".join(errors))
+        reference = reference_fold(self.backend, target, p.garment, p.lift)
         canonical = canonical_from_goal(truth["goal_vertices"], Pose2D(*truth["goal_pose"]))
         scale = canonical_scale(canonical)
-        verts = np.asarray(truth["vertices"])[:, :2]
+        verts = np.asarray(truth["vertices"])
         # A fold of the mirrored (flipped-over) garment is as good: take the better one.
         candidates = [reference, mirrored_goal(reference, mirror_index=truth.get("mirror_index"))]
-        r_unf = min(float(np.linalg.norm(verts - c[:, :2], axis=1).mean()) / scale for c in candidates)
+        r_unf = min(float(np.linalg.norm(verts[:, :2] - c[:, :2], axis=1).mean()) / scale for c in candidates)
+        # The paper also reports success by R_CA (the fold's shape after the best rigid fit).
+        r_ca = float(rewards(verts, reference, canonical=canonical, mirror_index=truth.get("mirror_index")).r_ca)
         success = r_unf <= p.threshold
-        self.write("result", {"success": bool(success), "r_unf": r_unf, "threshold": p.threshold})
+        self.write("result", {"success": bool(success), "r_unf": r_unf, "r_ca": r_ca, "threshold": p.threshold})
         self.log.scalar("metrics/fold_r_unf", r_unf)
-        self.feedback_message = f"fold {'succeeded' if success else 'failed'}: R_unf {r_unf:.3f} (threshold {p.threshold})"
+        self.log.scalar("metrics/fold_r_ca", r_ca)
+        self.feedback_message = (f"fold {'succeeded' if success else 'failed'}: R_unf {r_unf:.3f} "
+                                 f"(threshold {p.threshold}), R_CA {r_ca:.3f}")
         return Status.SUCCESS

@@ -9,7 +9,9 @@ with ``workers=0`` (no Ray at all; what the tests use).
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
+import os
 import math
 import sys
 import tempfile
@@ -94,29 +96,10 @@ def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_a
     indices = list(range(count if n is None else min(n, count)))
     results: list[EpisodeResult] = []
     bar = _bar(progress, len(indices))
-    if workers == 0 and ray_address is None:
-        for i in indices:
-            results.append(run_funnel_episode(tasks, i, **episode))
-            _tick(bar, results[-1])
-    else:
-        import ray
-
-        if not ray.is_initialized():
-            if ray_address:
-                ray.init(address=ray_address, log_to_driver=False)
-            else:
-                ray.init(num_cpus=max(workers, 1), include_dashboard=False, log_to_driver=False)
-        remote = ray.remote(num_cpus=1)(run_funnel_episode)
-        pending = [remote.remote(str(Path(tasks).resolve()), i, **episode) for i in indices]
-        try:
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                results.append(ray.get(done[0]))
-                _tick(bar, results[-1])
-        except KeyboardInterrupt:
-            for ref in pending:
-                ray.cancel(ref, force=True)
-            raise
+    path = str(Path(tasks).resolve())
+    for result in _map(run_funnel_episode, [(path, i) for i in indices], workers, ray_address, episode):
+        results.append(result)
+        _tick(bar, result)
     if bar is not None:
         bar.close()
     return sorted(results, key=lambda r: r.index)
@@ -183,3 +166,284 @@ def _tick(bar: Any, result: EpisodeResult) -> None:
             bar.set_postfix_str(f"IoU {result.final()['iou']:.2f}")
     elif result.error:
         print(f"funnels eval: task {result.index}: {result.error}", file=sys.stderr)
+
+
+# ----------------------------------------------------------------------------- folding
+FOLD_STARTS = ("crumpled", "fling", "funnel")
+"""The paper's folding table rows: the heuristic on the task's crumpled start, after
+unfolding with flings only, and after the full funnel (canonicalize-align)."""
+
+FOLD_PLANS = {"shirt": ("fold_sleeves", "fold_half"), "pants": ("fold_pants",)}
+
+UNFOLD_TREE = """
+name: eval_unfold
+blackboard: {{target: {target}}}
+root:
+  sequence:
+    - reset_garment: {{tasks: "{tasks}", index: {index}}}
+    - force_success:
+        child:
+          canonicalize_align:
+            target: "{{target}}"
+            until: {until}
+            max_steps: {steps}
+            policy: {policy}
+            primitives: {primitives}
+            metrics: "{{funnel}}"
+"""
+
+RESET_TREE = """
+name: eval_reset
+root:
+  reset_garment: {{tasks: "{tasks}", index: {index}}}
+"""
+
+FOLD_TREE = """
+name: eval_fold
+root:
+  sequence:
+    - detect_keypoints: {{detector: {detector}, keypoints: "{{keypoints}}"}}
+{folds}
+"""
+
+MEASURE_TREE = """
+name: eval_measure
+blackboard: {{target: {target}}}
+root:
+  measure_fold: {{target: "{{target}}", garment: {category}, result: "{{fold}}"}}
+"""
+
+
+@dataclass
+class FoldResult:
+    index: int
+    start: str  # one of FOLD_STARTS
+    success: bool = False  # by R_unf, as measure_fold decides
+    r_unf: float = math.nan
+    r_ca: float = math.nan
+    iou: float = math.nan  # of the garment when the fold began
+    steps: int = 0  # unfolding actions taken
+    fold_error: str = ""  # why the fold skills refused or failed ("" when they ran)
+    wall: float = 0.0
+    error: str = ""  # the episode itself broke (then it counts as a failure)
+
+
+def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "expert", steps: int = 10,
+                     stop_iou: float | None = 0.8, fling_steps: int = 3, detector: str = "template",
+                     backend: dict[str, Any] | None = None, target: dict[str, float] | None = None,
+                     images: str | None = None, references: str | None = None) -> FoldResult:
+    """Task ``index`` unfolded as ``start`` says, folded and measured, in this process.
+    ``images``: a folder for the camera images before and after the fold. ``references``:
+    a folder where the task's reference fold is kept, so the rows of one task (in other
+    worker processes) compute it once.
+
+    The reference fold is computed first, on the fresh backend: pybullet's results depend
+    on what ran before in the process, so a reference made after the row's own actions
+    would differ from row to row (in a fresh process it is the same every time).
+    """
+    from funnels.behaviours import runner
+    from funnels.behaviours.loader import load_tree
+    from funnels.behaviours.tick_log import NullLog
+    from funnels.robots.base import make_backend
+    from funnels.skills.episode import REFERENCE_LIFT, reference_fold
+    from funnels.skills.measure import measure
+    import py_trees
+
+    backend = backend or {}
+    category = backend.get("category", "shirt")
+    if category not in FOLD_PLANS:
+        raise ValueError(f"no fold heuristic for category {category!r} (known: {', '.join(FOLD_PLANS)})")
+    if start not in FOLD_STARTS:
+        raise ValueError(f"unknown fold start {start!r} (known: {', '.join(FOLD_STARTS)})")
+    target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
+    folds = "\n".join(f'    - {name}: {{keypoints: "{{keypoints}}"}}' for name in FOLD_PLANS[category])
+    until = json.dumps({"iou": stop_iou}) if stop_iou is not None else "{iou: null}"
+    texts = {
+        "reset": RESET_TREE.format(tasks=tasks, index=index),
+        "unfold": UNFOLD_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until,
+                                     steps=fling_steps if start == "fling" else steps, policy=json.dumps(policy),
+                                     primitives="fling" if start == "fling" else "both"),
+        "fold": FOLD_TREE.format(detector=detector, folds=folds),
+        "measure": MEASURE_TREE.format(target=json.dumps(target), category=category),
+    }
+    t0 = time.monotonic()
+    result = FoldResult(index, start)
+    sim = make_backend("sim", backend)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            trees = {}
+            for name, text in texts.items():
+                (Path(tmp) / f"{name}.yaml").write_text(text)
+                trees[name] = load_tree(Path(tmp) / f"{name}.yaml")
+        sim.reset(sim.load_task(tasks, index))
+        stored = None
+        if references:
+            tag = hashlib.sha1(json.dumps([tasks, target, backend], sort_keys=True).encode()).hexdigest()[:10]
+            stored = Path(references) / f"{index:03d}_{category}_{tag}.npy"
+            if stored.exists():
+                from funnels.robots.sim.reference import remember
+
+                remember(sim, _pose(target), (category, REFERENCE_LIFT), np.load(stored))
+        reference = reference_fold(sim, _pose(target), category)
+        if stored is not None and not stored.exists():
+            stored.parent.mkdir(parents=True, exist_ok=True)
+            np.save(stored.with_suffix(f".{os.getpid()}.npy"), reference)
+            os.replace(stored.with_suffix(f".{os.getpid()}.npy"), stored)  # whole, or not at all
+        if images:  # the reference fold, as the camera would see it (the row resets the garment)
+            sim.world.set_vertices(reference)
+            _save_image(Path(images) / f"{index:03d}_reference.png", sim.observe().rgb)
+        runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(), max_ticks=200_000)
+        if start != "crumpled":
+            funnel = py_trees.blackboard.Blackboard.storage.get("/funnel") or {}
+            result.steps = max(len(funnel.get("history", [])) - 1, 0)
+        before = sim.observe()
+        result.iou = measure(before, _pose(target))["iou"]
+        folded = runner.run(trees["fold"], sim, NullLog(), max_ticks=200_000)
+        if folded.status != "SUCCESS":
+            result.fold_error = folded.reason
+        measured = runner.run(trees["measure"], sim, NullLog(), max_ticks=1000)
+        if measured.status != "SUCCESS":
+            raise RuntimeError(measured.reason)
+        fold = py_trees.blackboard.Blackboard.storage["/fold"]
+        result.success, result.r_unf, result.r_ca = bool(fold["success"]), fold["r_unf"], fold["r_ca"]
+        if images:
+            _save_images(Path(images), result, before.rgb, sim.observe().rgb)
+    except Exception as exc:  # one broken episode must not end the evaluation
+        result.error = f"{type(exc).__name__}: {exc}"
+    finally:
+        sim.close()
+    result.wall = time.monotonic() - t0
+    return result
+
+
+def _pose(target: dict[str, float]) -> Any:
+    from funnels.robots.base import Pose2D
+
+    return Pose2D(target["x"], target["y"], target["theta"])
+
+
+def _save_images(folder: Path, r: FoldResult, before: np.ndarray, after: np.ndarray) -> None:
+    for name, rgb in (("before", before), ("after", after)):
+        _save_image(folder / f"{r.index:03d}_{r.start}_{name}.png", rgb)
+
+
+def _save_image(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+
+def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = FOLD_STARTS, workers: int = 2,
+                  ray_address: str | None = None, progress: bool = True, **episode: Any) -> list[FoldResult]:
+    """Every task of the file (or the first ``n``) from each start, in parallel workers."""
+    from funnels.robots.sim.tasks import load_tasks
+
+    count = len(load_tasks(tasks))
+    path = str(Path(tasks).resolve())
+    # Start-major order: a task's first row stores its reference fold before the others run.
+    jobs = [(path, i, s) for s in starts for i in range(count if n is None else min(n, count))]
+    results: list[FoldResult] = []
+    bar = _bar(progress, len(jobs))
+    for result in _map(run_fold_episode, jobs, workers, ray_address, episode):
+        results.append(result)
+        _tick_fold(bar, result)
+    if bar is not None:
+        bar.close()
+    return sorted(results, key=lambda r: (r.index, FOLD_STARTS.index(r.start)))
+
+
+def _map(fn: Any, jobs: list[tuple], workers: int, ray_address: str | None, kwargs: dict[str, Any]) -> Any:
+    """``fn(*job, **kwargs)`` for each job, as they finish: here, or on Ray with a fresh
+    worker process per job (pybullet's results depend on what ran before in a process;
+    a fresh one makes each episode reproducible on its own)."""
+    if workers == 0 and ray_address is None:
+        for job in jobs:
+            yield fn(*job, **kwargs)
+        return
+    import ray
+
+    if not ray.is_initialized():
+        if ray_address:
+            ray.init(address=ray_address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=max(workers, 1), include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(num_cpus=1, max_calls=1)(fn)
+    pending = [remote.remote(*job, **kwargs) for job in jobs]
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+    except KeyboardInterrupt:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise
+
+
+def _tick_fold(bar: Any, r: FoldResult) -> None:
+    if bar is not None:
+        bar.update(1)
+        bar.set_postfix_str(f"task {r.index} {r.start}: {'ok' if r.success else 'failed'}")
+    if r.error:
+        print(f"funnels eval: task {r.index} ({r.start}): {r.error}", file=sys.stderr)
+
+
+def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None) -> dict[str, dict[str, float]]:
+    """Per start: success rate by R_unf (and by R_CA) under ``threshold`` (default
+    measure_fold's) with its standard error, mean R_unf / R_CA, the IoU the fold began
+    from, and the count. A broken episode counts as a failure."""
+    from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD
+
+    threshold = FOLD_SUCCESS_THRESHOLD if threshold is None else threshold
+    out: dict[str, dict[str, float]] = {}
+    for start in FOLD_STARTS:
+        rows = [r for r in results if r.start == start]
+        if not rows:
+            continue
+        ok = np.array([r.r_unf <= threshold for r in rows], dtype=float)  # NaN compares False
+        ok_ca = np.array([r.r_ca <= threshold for r in rows], dtype=float)
+        measured = [r for r in rows if not r.error]
+        out[start] = {
+            "n": len(rows),
+            "success": float(ok.mean()),
+            "success_se": float(math.sqrt(ok.mean() * (1 - ok.mean()) / len(rows))),
+            "success_ca": float(ok_ca.mean()),
+            "r_unf": float(np.mean([r.r_unf for r in measured])) if measured else math.nan,
+            "r_ca": float(np.mean([r.r_ca for r in measured])) if measured else math.nan,
+            "iou": float(np.mean([r.iou for r in measured])) if measured else math.nan,
+            "refused": float(np.mean([bool(r.fold_error) for r in rows])),
+            "errors": float(sum(bool(r.error) for r in rows)),
+        }
+    return out
+
+
+def format_fold_table(summary: dict[str, dict[str, float]]) -> str:
+    """The folding table: one row per start."""
+    head = f"{'start':<10}{'n':>5}{'success %':>16}{'by R_CA %':>11}{'R_unf':>8}{'R_CA':>8}{'IoU':>7}{'refused %':>11}"
+    lines = [head]
+    for start, s in summary.items():
+        lines.append(f"{start:<10}{int(s['n']):>5}{100 * s['success']:>9.1f} ± {100 * s['success_se']:<4.1f}"
+                     f"{100 * s['success_ca']:>11.1f}{s['r_unf']:>8.3f}{s['r_ca']:>8.3f}{s['iou']:>7.3f}"
+                     f"{100 * s['refused']:>11.1f}")
+    return "\n".join(lines)
+
+
+def read_fold_results(path: Path) -> list[FoldResult]:
+    """The rows :func:`write_fold_results` wrote (to re-summarise under another threshold)."""
+    kinds = {"index": int, "steps": int, "success": lambda v: v == "True", "r_unf": float, "r_ca": float,
+             "iou": float, "wall": float}
+    with Path(path).open(newline="") as fh:
+        return [FoldResult(**{k: kinds.get(k, str)(v) for k, v in row.items()}) for row in csv.DictReader(fh)]
+
+
+def write_fold_results(results: Sequence[FoldResult], out: Path) -> Path:
+    """One CSV row per (task, start)."""
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "folds.csv"
+    names = list(FoldResult.__dataclass_fields__)
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(names)
+        for r in results:
+            writer.writerow([getattr(r, k) for k in names])
+    return path

@@ -246,9 +246,8 @@ def test_ironing_stroke_and_per_tick_logging() -> None:
         no_iron.close()
 
 
-def test_fling_raises_coverage_of_crumpled_shirts() -> None:
-    """The expert's aligned fling on 10 unseen crumpled shirts (240-vertex meshes, to keep
-    it to about a minute): coverage goes up on average, and on most of them."""
+def _fling_coverages() -> tuple[list[float], list[float]]:
+    """Coverage before and after the expert's first fling on 10 crumpled shirts."""
     from funnels.perception.metrics import coverage
     from funnels.robots.base import Pose2D
     from funnels.skills.policies.expert import ExpertPolicy
@@ -279,6 +278,37 @@ def test_fling_raises_coverage_of_crumpled_shirts() -> None:
             after.append(coverage(obs.truth["mask"], obs.truth["goal_mask"]))
     finally:
         b.close()
+    return before, after
+
+
+def test_fling_raises_coverage_of_crumpled_shirts() -> None:
+    """The expert's aligned fling on 10 unseen crumpled shirts (240-vertex meshes, to keep
+    it to about a minute): coverage goes up on average, and on most of them. In a fresh
+    process, as the ironing stroke: after other tests' simulations the same flings gave a
+    mean gain of 0.03 (measured), where a fresh process gives the user's result."""
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        before, after = pool.apply(_fling_coverages)
     gains = np.array(after) - np.array(before)
-    # Measured: mean gain 0.14-0.3, 7-10 of 10 up (runs are not bit-deterministic).
+    # Measured in a fresh process: mean gain 0.14-0.3, 7-10 of 10 up.
     assert gains.mean() > 0.1 and (gains > 0).sum() >= 6, (np.round(before, 2), np.round(after, 2))
+
+
+def test_generation_skips_an_instance_that_blows_up(monkeypatch) -> None:
+    """One mesh that cannot be settled must not end a 50-task generation: it is skipped,
+    with a warning naming it, and a spare instance takes its place."""
+    from funnels.robots.sim import tasks as tasks_module
+
+    made: list[int] = []
+
+    def fake_make_task(category, kind, inst, seed, **_):
+        if not made and inst == tasks_module.seeds_for_split(category, "test", 1)[0]:
+            made.append(inst)
+            raise tasks_module.BlowUp("cloth fell through the table (z -2.38 m)")
+        return inst
+
+    monkeypatch.setattr(tasks_module, "make_task", fake_make_task)
+    with pytest.warns(UserWarning, match="instance .* skipped: cloth fell through"):
+        got = tasks_module.generate_tasks("shirt", "hard", "test", 3)
+    assert len(got) == 3 and made[0] not in got

@@ -76,7 +76,7 @@ class SimBackend:
         vertex_budget: int = 480,
         scene: str = "table",
         plan_sample: float = 0.05,
-        grasp_radius: float = 0.02,
+        grasp_radius: float = 0.01,
         grasp_fallback: float = 0.04,
         world: WorldConfig | dict | None = None,
         kinematics: KinematicsConfig | dict | None = None,
@@ -252,11 +252,11 @@ class SimBackend:
             raise IndexError(f"{path} holds {len(tasks)} tasks; there is no task {index}")
         return tasks[index]
 
-    def reference_configuration(self, target: Any, step: Any) -> np.ndarray:
+    def reference_configuration(self, target: Any, step: Any, key: Any = None) -> np.ndarray:
         """Ground truth for downstream metrics: see :mod:`.reference` (privileged, sim only)."""
         from .reference import reference_configuration
 
-        return reference_configuration(self, target, step)
+        return reference_configuration(self, target, step, key=key)
 
     def close(self) -> None:
         self._cancel_running()

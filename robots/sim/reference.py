@@ -9,7 +9,7 @@ keypoints) to completion, reads the vertices, and puts the world back as it was.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, Hashable
 
 import numpy as np
 
@@ -20,10 +20,15 @@ if TYPE_CHECKING:
 
 StepFn = Callable[[Observation, int], "Action | None"]
 MAX_POLLS = 5000  # a motion is a few hundred polls; this only guards against a hang
+# Reference folds already computed in this process, by (garment instance, target, fold,
+# world): an evaluation measures several starts of one task against the same reference,
+# and pybullet's chaos would otherwise give each a slightly different one.
+_REFERENCES: dict[tuple, np.ndarray] = {}
+_MAX_REFERENCES = 64
 
 
 def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn, *, max_steps: int = 4,
-                            settle: float = 1.0) -> np.ndarray:
+                            settle: float = 1.0, key: Hashable | None = None) -> np.ndarray:
     """The vertices the actions of ``step`` leave the canonical garment in, at ``target``.
 
     Args:
@@ -32,6 +37,8 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
         step: ``step(observation, i)`` returns the i-th action, or None when done.
         max_steps: at most this many actions.
         settle: idle seconds after the last action, so the cloth comes to rest.
+        key: names what ``step`` does (e.g. the fold and its lift); given, the result is
+            kept and reused for the same garment instance, target and world config.
 
     Raises:
         RuntimeError: when a planned action is refused or fails (the reason is given).
@@ -41,6 +48,9 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
     task, world = backend.task, backend.world
     if task is None or backend.garment is None:
         raise RuntimeError("reference_configuration needs a reset backend")
+    cache_key = None if key is None else _cache_key(backend, target, key)
+    if cache_key in _REFERENCES:
+        return _REFERENCES[cache_key].copy()
     saved_vertices = world.vertices().copy()
     saved_clock, saved_q, saved_ee = backend._clock, dict(backend._q), dict(backend._ee)
     log, backend.log = backend.log, None  # the reference run is not part of the recording
@@ -62,9 +72,29 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
             if status is MotionStatus.FAILURE:
                 raise RuntimeError(f"reference {type(action).__name__} failed: {motion.reason}")
         backend.advance(settle)
-        return world.vertices().copy()
+        result = world.vertices().copy()
+        if cache_key is not None:
+            _keep(cache_key, result)
+        return result
     finally:
         world.load(backend.garment, saved_vertices, task.scene)
         backend.monitor.reset(world.vertices(), settled=True)
         backend._clock, backend._q, backend._ee = saved_clock, saved_q, saved_ee
         backend.log = log
+
+
+def remember(backend: "SimBackend", target: Pose2D, key: Hashable, vertices: np.ndarray) -> None:
+    """Hand this process a reference computed elsewhere (e.g. by another worker, from disk)."""
+    _keep(_cache_key(backend, target, key), np.asarray(vertices, dtype=np.float64))
+
+
+def _cache_key(backend: "SimBackend", target: Pose2D, key: Hashable) -> tuple:
+    task = backend.task
+    return (task.category, task.instance_seed, task.vertex_budget, task.scene, round(target.x, 6),
+            round(target.y, 6), round(target.theta, 6), key, repr(backend.world.config))
+
+
+def _keep(cache_key: tuple, vertices: np.ndarray) -> None:
+    if len(_REFERENCES) >= _MAX_REFERENCES:
+        _REFERENCES.pop(next(iter(_REFERENCES)))
+    _REFERENCES[cache_key] = vertices.copy()

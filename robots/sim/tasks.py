@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import json
 import math
+import sys
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -275,23 +277,46 @@ def generate_tasks(
     vertex_budget: int = 480,
     gen: GenerationConfig | None = None,
     goal_pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    progress: bool = False,
 ) -> list[Task]:
-    """``n`` tasks of ``kind`` on distinct instances of ``split`` (seeded, reproducible
-    up to the simulator's own non-determinism with self-collision, SIM_NOTES)."""
+    """``n`` tasks of ``kind`` on distinct instances of ``split`` (seeded; reproducible when
+    generated in a fresh process, docs/sim.md). ``progress``: a bar on stderr (a task
+    costs 5-10 s)."""
     if category not in CATEGORIES:
         raise KeyError(f"unknown garment category {category!r} (known: {', '.join(CATEGORIES)})")
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
-    instances = seeds_for_split(category, split, n, start=seed * 1000)
+    # Spare instances: a mesh whose canonical settling or every drop blows up is skipped
+    # (one of 50 fell through the table while settling flat, measured) rather than ending
+    # the whole generation.
+    instances = seeds_for_split(category, split, 2 * n + 10, start=seed * 1000)
     world = SimWorld()
+    tasks: list[Task] = []
+    skipped: list[str] = []
+    bar = None
+    if progress and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, unit="task", desc=f"{kind} {category}", file=sys.stderr)
     try:
-        return [
-            make_task(category, kind, inst, seed * 100003 + i, world=world, vertex_budget=vertex_budget,
-                      gen=gen, goal_pose=goal_pose)
-            for i, inst in enumerate(instances)
-        ]
+        for i, inst in enumerate(instances):
+            if len(tasks) == n:
+                break
+            try:
+                tasks.append(make_task(category, kind, inst, seed * 100003 + i, world=world,
+                                       vertex_budget=vertex_budget, gen=gen, goal_pose=goal_pose))
+                if bar is not None:
+                    bar.update(1)
+            except (BlowUp, RuntimeError) as exc:
+                skipped.append(f"instance {inst}: {exc}")
+                warnings.warn(f"{category} instance {inst} skipped: {exc}", stacklevel=2)
     finally:
         world.close()
+        if bar is not None:
+            bar.close()
+    if len(tasks) < n:
+        raise RuntimeError(f"only {len(tasks)} of {n} {category} tasks could be generated; " + "; ".join(skipped))
+    return tasks
 
 
 # ------------------------------------------------------------------------- task files

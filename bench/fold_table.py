@@ -1,0 +1,110 @@
+"""The paper's folding table on our simulator: fold success of the heuristic from the
+crumpled start, after fling-only unfolding, and after the full funnel (expert policy by
+default), on unseen hard shirt tasks of the test split.
+
+Slow: an episode row is 30-150 s of wall time on one core here, so 50 tasks x 3 rows
+take about 1.5 hours with 2 workers. Before/after-fold images land in --out/images.
+
+    python bench/fold_table.py [--n 50] [--workers 2] [--policy expert] [--out runs/fold_table]
+    python bench/fold_table.py --summarise runs/fold_table/folds.csv --threshold 0.2  # re-table
+    python bench/fold_table.py --summarise runs/fold_table/folds.csv --pictures docs/img/fold_threshold.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from funnels.skills import evaluate
+from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD
+
+
+def task_file(folder: Path, category: str, n: int, seed: int) -> str:
+    from funnels.robots.sim.tasks import generate_tasks, save_tasks
+
+    path = folder / f"{category}_hard_test_{n}_s{seed}.npz"
+    if not path.exists():
+        print(f"generating {n} hard {category} test tasks -> {path}", flush=True)
+        save_tasks(generate_tasks(category, "hard", "test", n, seed=seed, progress=True), path)
+    return str(path)
+
+
+def write_threshold_pictures(results: list, images: Path, threshold: float, out: Path, per_side: int = 3) -> None:
+    """A sheet of (reference fold | fold) pairs: the ``per_side`` measured folds just under
+    ``threshold`` in the top rows, the ones just over it below, each labelled with its R_unf."""
+    import cv2
+    import numpy as np
+
+    measured = sorted((r for r in results if not r.error and r.r_unf == r.r_unf), key=lambda r: r.r_unf)
+    inside = [r for r in measured if r.r_unf <= threshold][-per_side:]
+    outside = [r for r in measured if r.r_unf > threshold][:per_side]
+
+    def tile(path: Path, label: str) -> np.ndarray:
+        img = cv2.imread(str(path))
+        img = np.full((480, 480, 3), 80, np.uint8) if img is None else img
+        img = cv2.resize(img[60:420, 60:420], (240, 240))
+        cv2.putText(img, label, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        return img
+
+    def pair(r: object | None, side: str) -> np.ndarray:
+        if r is None:
+            return np.full((240, 480, 3), 255, np.uint8)
+        return np.hstack([
+            tile(images / f"{r.index:03d}_reference.png", f"task {r.index}: reference fold"),
+            tile(images / f"{r.index:03d}_{r.start}_after.png", f"{r.start}: R_unf {r.r_unf:.3f} ({side})"),
+        ])
+
+    if not inside and not outside:
+        raise SystemExit("no measured folds to show")
+    # Left column: just inside the threshold; right column: just outside.
+    rows = [np.hstack([pair(inside[-1 - k] if k < len(inside) else None, "success"), np.full((240, 8, 3), 255, np.uint8),
+                       pair(outside[k] if k < len(outside) else None, "failure")]) for k in range(per_side)]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), np.vstack(rows))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=50, help="tasks (the first N of a 50-task file; more: a bigger file)")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--policy", default="expert")
+    parser.add_argument("--starts", default=",".join(evaluate.FOLD_STARTS))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tasks-dir", type=Path, default=Path("runs/bench_tasks"))
+    parser.add_argument("--out", type=Path, default=Path("runs/fold_table"))
+    parser.add_argument("--summarise", type=Path, help="only re-table this folds.csv (no simulation)")
+    parser.add_argument("--threshold", type=float, default=FOLD_SUCCESS_THRESHOLD, help="success: R_unf under this")
+    parser.add_argument("--pictures", type=Path, help="with --summarise: write the folds just inside and just "
+                                                      "outside the threshold, next to their references, to this PNG")
+    args = parser.parse_args()
+    if args.summarise and args.pictures:
+        write_threshold_pictures(evaluate.read_fold_results(args.summarise), args.summarise.parent / "images",
+                                 args.threshold, args.pictures)
+        print(f"pictures of the folds either side of R_unf {args.threshold} in {args.pictures}")
+        return
+    if args.summarise:
+        results = evaluate.read_fold_results(args.summarise)
+        summary = evaluate.summarise_fold(results, args.threshold)
+        print(evaluate.format_fold_table(summary))
+        cells = ", ".join(f"{k} {100 * v['success']:.1f}%" for k, v in summary.items())
+        print(f"fold success (R_unf <= {args.threshold}) on {len({r.index for r in results})} tasks: {cells}")
+        return
+    args.tasks_dir.mkdir(parents=True, exist_ok=True)
+
+    start = time.monotonic()
+    tasks = task_file(args.tasks_dir, "shirt", max(args.n, 50), args.seed)
+    results = evaluate.evaluate_fold(tasks, n=args.n, workers=args.workers, starts=args.starts.split(","),
+                                     policy=args.policy, images=str((args.out / "images").resolve()),
+                                     references=str((args.out / "references").resolve()))
+    path = evaluate.write_fold_results(results, args.out)
+    summary = evaluate.summarise_fold(results)
+    print(evaluate.format_fold_table(summary))
+    print(f"per-task rows in {path}; images in {args.out / 'images'}")
+    cells = ", ".join(f"{k} {100 * v['success']:.1f}%" for k, v in summary.items())
+    print(f"fold success (R_unf <= {FOLD_SUCCESS_THRESHOLD}) on {args.n} hard shirts: {cells} "
+          f"[{time.monotonic() - start:.0f} s]")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,83 @@
+"""`funnels eval fold`: the folding table's bookkeeping, and fold_shirt.yaml end to end."""
+
+from __future__ import annotations
+
+import math
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from funnels.behaviours.cli import main
+from funnels.skills.evaluate import FoldResult, read_fold_results, summarise_fold, write_fold_results
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def rows() -> list[FoldResult]:
+    return [
+        FoldResult(0, "crumpled", r_unf=0.40, r_ca=0.30),
+        FoldResult(1, "crumpled", r_unf=math.nan, r_ca=math.nan, error="RuntimeError: broke"),
+        FoldResult(0, "funnel", success=True, r_unf=0.08, r_ca=0.05, iou=0.8, steps=3),
+        FoldResult(1, "funnel", r_unf=0.15, r_ca=0.09, iou=0.7, steps=10, fold_error="fold_half: refused"),
+    ]
+
+
+def test_success_rates_follow_the_threshold_and_broken_episodes_count_as_failures() -> None:
+    s = summarise_fold(rows(), threshold=0.1)
+    assert s["crumpled"]["success"] == 0.0 and s["crumpled"]["errors"] == 1
+    assert s["crumpled"]["r_unf"] == pytest.approx(0.40)  # the broken one has no R_unf to average
+    assert s["funnel"]["success"] == 0.5 and s["funnel"]["success_ca"] == 1.0
+    assert s["funnel"]["refused"] == 0.5
+    assert summarise_fold(rows(), threshold=0.2)["funnel"]["success"] == 1.0
+    assert "fling" not in s  # rows that were not run are not reported
+
+
+def test_results_round_trip_through_the_csv(tmp_path: Path) -> None:
+    path = write_fold_results(rows(), tmp_path)
+    back = read_fold_results(path)
+    assert [(r.index, r.start, r.success, r.steps, r.fold_error, r.error) for r in back] == [
+        (r.index, r.start, r.success, r.steps, r.fold_error, r.error) for r in rows()]
+    again, first = summarise_fold(back, 0.1), summarise_fold(rows(), 0.1)
+    for start in first:
+        assert again[start] == pytest.approx(first[start], nan_ok=True)
+
+
+def test_unknown_start_is_one_line_naming_the_choices(tmp_path: Path, capsys) -> None:
+    tasks = tmp_path / "t.npz"
+    tasks.write_bytes(b"")
+    assert main(["eval", "fold", "--tasks", str(tasks), "--starts", "crumpled,flop"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--starts" in err and "crumpled, fling, funnel" in err and "flop" in err and len(err.splitlines()) == 1
+
+
+EASY_SEED = 0  # a fixed easy task (chosen once: see the test's docstring)
+
+
+@pytest.mark.slow
+def test_fold_shirt_folds_an_easy_shirt_end_to_end(tmp_path: Path) -> None:
+    """`funnels run trees/fold_shirt.yaml` on a fixed easy task: the fold succeeds and the
+    recording holds every tick. Run as a user runs it, in its own process (pybullet's
+    results depend on what ran before in a process)."""
+    config = tmp_path / "easy.yaml"
+    config.write_text("kind: easy\nsplit: test\n")
+    rrd = tmp_path / "fold.rrd"
+    proc = subprocess.run(
+        [sys.executable, "-m", "funnels.behaviours.cli", "run", str(REPO / "trees" / "fold_shirt.yaml"),
+         "--config", str(config), "--seed", str(EASY_SEED), "--rrd", str(rrd), "--quiet"],
+        capture_output=True, text=True, timeout=600,
+    )
+    summary = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else proc.stderr
+    assert proc.returncode == 0, summary
+    assert "fold_shirt: SUCCESS" in summary and "fold.success=True" in summary, summary
+    ticks = int(re.search(r"(\d+) ticks", summary).group(1))
+
+    from _ticklog_helpers import Recording
+
+    rec = Recording(rrd)
+    lanes = rec.entities("/tree/nodes/")
+    root = next(lane for lane in lanes if lane.endswith("_fold_shirt"))
+    assert rec.ticks(root, "StateChange:state") == list(range(ticks))
+    assert rec.series("/metrics/fold_r_unf", "Scalars:scalars")  # the measured fold is in the log
