@@ -8,6 +8,7 @@ take about 1.5 hours with 2 workers. Before/after-fold images land in --out/imag
     python bench/fold_table.py [--n 50] [--workers 2] [--policy expert] [--out runs/fold_table]
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --threshold 0.2  # re-table
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --pictures docs/img/fold_threshold.png
+    python bench/fold_table.py --summarise runs/fold_table/folds.csv --before-after 2 --pictures docs/img/fold_before_after.png
 """
 
 from __future__ import annotations
@@ -30,6 +31,29 @@ def task_file(folder: Path, category: str, n: int, seed: int) -> str:
     return str(path)
 
 
+def _tile(path: Path, label: str):
+    import cv2
+    import numpy as np
+
+    img = cv2.imread(str(path))
+    img = np.full((480, 480, 3), 80, np.uint8) if img is None else img
+    img = cv2.resize(img[60:420, 60:420], (240, 240))
+    cv2.putText(img, label, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def write_before_after(images: Path, index: int, out: Path) -> None:
+    """One task: crumpled start | after the funnel | folded | the reference fold."""
+    import cv2
+    import numpy as np
+
+    names = [("crumpled_before", "crumpled start"), ("funnel_before", "after the funnel"),
+             ("funnel_after", "folded"), ("reference", "reference fold")]
+    tiles = [_tile(images / (f"{index:03d}_{n}.png"), label) for n, label in names]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), np.hstack(tiles))
+
+
 def write_threshold_pictures(results: list, images: Path, threshold: float, out: Path, per_side: int = 3) -> None:
     """A sheet of (reference fold | fold) pairs: the ``per_side`` measured folds just under
     ``threshold`` in the top rows, the ones just over it below, each labelled with its R_unf."""
@@ -40,19 +64,12 @@ def write_threshold_pictures(results: list, images: Path, threshold: float, out:
     inside = [r for r in measured if r.r_unf <= threshold][-per_side:]
     outside = [r for r in measured if r.r_unf > threshold][:per_side]
 
-    def tile(path: Path, label: str) -> np.ndarray:
-        img = cv2.imread(str(path))
-        img = np.full((480, 480, 3), 80, np.uint8) if img is None else img
-        img = cv2.resize(img[60:420, 60:420], (240, 240))
-        cv2.putText(img, label, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-        return img
-
     def pair(r: object | None, side: str) -> np.ndarray:
         if r is None:
             return np.full((240, 480, 3), 255, np.uint8)
         return np.hstack([
-            tile(images / f"{r.index:03d}_reference.png", f"task {r.index}: reference fold"),
-            tile(images / f"{r.index:03d}_{r.start}_after.png", f"{r.start}: R_unf {r.r_unf:.3f} ({side})"),
+            _tile(images / f"{r.index:03d}_reference.png", f"task {r.index}: reference fold"),
+            _tile(images / f"{r.index:03d}_{r.start}_after.png", f"{r.start}: R_unf {r.r_unf:.3f} ({side})"),
         ])
 
     if not inside and not outside:
@@ -77,7 +94,13 @@ def main() -> None:
     parser.add_argument("--threshold", type=float, default=FOLD_SUCCESS_THRESHOLD, help="success: R_unf under this")
     parser.add_argument("--pictures", type=Path, help="with --summarise: write the folds just inside and just "
                                                       "outside the threshold, next to their references, to this PNG")
+    parser.add_argument("--before-after", type=int, metavar="TASK",
+                        help="with --pictures: instead, task TASK's crumpled start, funnel, fold and reference")
     args = parser.parse_args()
+    if args.summarise and args.pictures and args.before_after is not None:
+        write_before_after(args.summarise.parent / "images", args.before_after, args.pictures)
+        print(f"task {args.before_after} before and after in {args.pictures}")
+        return
     if args.summarise and args.pictures:
         write_threshold_pictures(evaluate.read_fold_results(args.summarise), args.summarise.parent / "images",
                                  args.threshold, args.pictures)

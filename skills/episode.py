@@ -23,9 +23,12 @@ from funnels.robots.base import Pose2D
 from funnels.skills.canonicalize import Target
 from funnels.skills.fold import FOLD_SEQUENCES
 
-FOLD_SUCCESS_THRESHOLD = 0.10
-"""R_unf (normalised by sqrt(h*w)) under which a fold counts as a success; chosen from
-pictures of folds just inside and just outside it (see bench/fold_table.py)."""
+FOLD_SUCCESS_THRESHOLD = 0.15
+"""R_unf (normalised by sqrt(h*w)) under which a fold counts as a success. Chosen from
+pictures (docs/img/fold_threshold.png, made by bench/fold_table.py): on 12 hard shirts the
+folds that look folded scored 0.074-0.111, the nearest that do not (a fold that blew up
+half way, sleeves left out) 0.251-0.266; and the same two folds from the same start end
+0.12-0.18 apart in this sim (docs/sim.md), so 0.10 would fail good folds by noise."""
 
 
 REFERENCE_LIFT = 0.12

@@ -229,7 +229,7 @@ class FoldResult:
 
 
 def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "expert", steps: int = 10,
-                     stop_iou: float | None = 0.8, fling_steps: int = 3, detector: str = "template",
+                     stop_iou: float | None = 0.75, fling_steps: int = 3, detector: str = "template",
                      backend: dict[str, Any] | None = None, target: dict[str, float] | None = None,
                      images: str | None = None, references: str | None = None) -> FoldResult:
     """Task ``index`` unfolded as ``start`` says, folded and measured, in this process.

@@ -89,7 +89,7 @@ def detect_keypoints(
     model: KeypointModel | None = None,
     template: GarmentTemplate | None = None,
     max_deviation: float = 0.2,
-    max_off_cloth: float = 0.07,
+    max_off_cloth: float = 0.10,
     min_iou: float = 0.6,
     min_confidence: float = 0.1,
 ) -> dict[str, Any]:
@@ -106,9 +106,11 @@ def detect_keypoints(
         max_off_cloth: farthest a detected keypoint may lie off the cloth mask (m), before
             it is moved onto the cloth. The template's corners are sharper than settled
             cloth: up to 3.5 cm past a rounded cuff on canonical shirts (0.03 refused 1 of
-            24 unseen ones), and a flung shirt's cuffs droop, leaving the template's sleeve
-            end up to 6 cm off the cloth (measured); the distance check still catches a
-            keypoint on the wrong part.
+            24 unseen ones), and a flung shirt's cuffs droop or tuck under, leaving the
+            template's sleeve end 7.3-8.5 cm off the cloth after the funnel in 6 of 12
+            hard tasks (crumpled shirts: 12-21 cm; measured with bench/fold_table.py);
+            template keypoints are moved onto the cloth from as far. The distance check
+            still catches a keypoint on the wrong part.
         min_iou: template: least IoU of the fitted outline with the cloth mask.
         min_confidence: learned: least mean heatmap confidence.
 
@@ -146,7 +148,7 @@ def detect_keypoints(
         raw = np.array([fit.pixels[n] for n in names])
         # Along the outline's normals: the template's corners are sharper than cloth.
         pixels, _ = snap_along_normals(raw, _image_normals(obs.camera, fit, names, height), mask,
-                                       reach=0.04 / m_per_px)
+                                       reach=max_off_cloth / m_per_px)
         points = obs.camera.pixel_to_table(pixels, obs.depth)
         score = fit.iou
     elif detector == "learned":
@@ -186,7 +188,7 @@ class DetectKeypointsParams(BaseModel):
                                                      "skills/checkpoints/keypoints_{category}.pt)")
     max_deviation: float = Field(0.2, gt=0, description="largest distance of one keypoint from where the "
                                                         "template puts it given the others, x garment size")
-    max_off_cloth: float = Field(0.07, ge=0, description="farthest a detected keypoint may lie off the cloth (m)")
+    max_off_cloth: float = Field(0.10, ge=0, description="farthest a detected keypoint may lie off the cloth (m)")
     min_iou: float = Field(0.6, ge=0, le=1, description="template: least IoU of the fitted outline with the mask")
     min_confidence: float = Field(0.1, ge=0, le=1, description="learned: least mean heatmap confidence")
     keypoints: str = Output("{keypoints}", description="written: {category, detector, score, points {name: "

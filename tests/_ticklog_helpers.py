@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import py_trees
 import rerun as rr
 from py_trees.common import Status
@@ -128,8 +129,11 @@ class Recording:
                                   and batch.schema.field(n).metadata.get(b"rerun:kind") == b"index")
             ticks = batch.column("tick").to_pylist() if "tick" in names else [None] * batch.num_rows
             if "tick" in names and "sim_time" in names:
-                for t, s in zip(ticks, batch.column("sim_time").to_pylist(), strict=True):
-                    self.sim_time[t] = s.total_seconds()
+                # As int64 nanoseconds: a sim clock of 6.6333... s is not a whole number
+                # of microseconds, which to_pylist's timedelta cannot hold.
+                nanos = batch.column("sim_time").cast(pa.int64()).to_pylist()
+                for t, ns in zip(ticks, nanos, strict=True):
+                    self.sim_time[t] = None if ns is None else ns / 1e9
             for name in names:
                 meta = batch.schema.field(name).metadata or {}
                 if meta.get(b"rerun:kind") != b"data":

@@ -5,7 +5,7 @@ description: >
   more, starting from a fresh fling.
 args:
   target: {default: {x: 0.0, y: 0.0, theta: 0.0}, description: "goal pose on the table (m, rad)"}
-  until: {default: {iou: 0.8}, description: "convergence thresholds (iou, coverage, r_ca)"}
+  until: {default: {iou: 0.75}, description: "convergence thresholds (iou, coverage, r_ca)"}
   max_steps: {default: 10, description: "actions per attempt"}
   metrics: {required: true, description: "the caller's key the funnel's metrics are written to"}
 root:
