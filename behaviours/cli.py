@@ -109,8 +109,8 @@ def _parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_eval_funnel)
     f = esub.add_parser("fold", help="the folding table: fold success from the crumpled start, after flings, "
                                      "after the funnel")
-    f.add_argument("--category", default="shirt", choices=["shirt", "pants"])
-    f.add_argument("--tasks", type=Path, required=True, help="task file from `funnels tasks generate`")
+    f.add_argument("--tasks", type=Path, required=True,
+                   help="task file from `funnels tasks generate` (shirt or pants: the fold follows the garment)")
     f.add_argument("--starts", default="crumpled,fling,funnel",
                    help="comma-separated rows: crumpled (no unfolding), fling (flings only), funnel (full)")
     f.add_argument("--policy", default="expert", help="unfolding policy: expert, or value_maps:CHECKPOINT")
@@ -319,6 +319,7 @@ def cmd_eval_funnel(args: argparse.Namespace) -> int:
 
 
 def cmd_eval_fold(args: argparse.Namespace) -> int:
+    from funnels.robots.sim.tasks import load_tasks
     from funnels.skills import evaluate
 
     if not args.tasks.is_file():
@@ -327,17 +328,22 @@ def cmd_eval_fold(args: argparse.Namespace) -> int:
     unknown = [s for s in starts if s not in evaluate.FOLD_STARTS]
     if unknown or not starts:
         raise BadInput(f"--starts: expected some of {', '.join(evaluate.FOLD_STARTS)}, got {args.starts!r}")
+    try:
+        count = len(load_tasks(args.tasks))
+    except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same one-line answer
+        raise BadInput(f"{args.tasks}: not a task file ({type(exc).__name__}: {exc})") from None
+    if count == 0 or (args.n is not None and args.n < 1):
+        raise BadInput(f"{args.tasks}: expected at least one task, got {count if count == 0 else f'--n {args.n}'}")
     out = args.out or Path("runs") / f"eval-fold-{time.strftime('%Y%m%d-%H%M%S')}"
     start = time.monotonic()
     results = evaluate.evaluate_fold(str(args.tasks), n=args.n, workers=args.workers, ray_address=args.ray_address,
                                      starts=starts, policy=policy_spec(args.policy), steps=args.steps,
-                                     fling_steps=args.fling_steps, detector=args.detector,
-                                     backend={"category": args.category},
+                                     fling_steps=args.fling_steps, detector=args.detector, out=out,
                                      images=str((out / "images").resolve()) if args.images else None,
                                      references=str((out / "references").resolve()))
     print(evaluate.format_fold_table(evaluate.summarise_fold(results)))
     broken = [r for r in results if r.error]
-    path = evaluate.write_fold_results(results, out)
+    path = out / "folds.csv"
     print(f"{len(results)} folds ({len(broken)} broke), {time.monotonic() - start:.0f} s wall; results in {path.parent}")
     return EXIT_FAILURE if len(broken) == len(results) else EXIT_SUCCESS
 

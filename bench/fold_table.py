@@ -56,7 +56,8 @@ def write_before_after(images: Path, index: int, out: Path) -> None:
 
 def write_threshold_pictures(results: list, images: Path, threshold: float, out: Path, per_side: int = 3) -> None:
     """A sheet of (reference fold | fold) pairs: the ``per_side`` measured folds just under
-    ``threshold`` in the top rows, the ones just over it below, each labelled with its R_unf."""
+    ``threshold`` in the left column, the ones just over it in the right, each labelled
+    with its R_unf."""
     import cv2
     import numpy as np
 
@@ -117,10 +118,13 @@ def main() -> None:
 
     start = time.monotonic()
     tasks = task_file(args.tasks_dir, "shirt", max(args.n, 50), args.seed)
+    from funnels.behaviours.cli import policy_spec
+
     results = evaluate.evaluate_fold(tasks, n=args.n, workers=args.workers, starts=args.starts.split(","),
-                                     policy=args.policy, images=str((args.out / "images").resolve()),
+                                     policy=policy_spec(args.policy), out=args.out,
+                                     images=str((args.out / "images").resolve()),
                                      references=str((args.out / "references").resolve()))
-    path = evaluate.write_fold_results(results, args.out)
+    path = args.out / "folds.csv"
     summary = evaluate.summarise_fold(results)
     print(evaluate.format_fold_table(summary))
     print(f"per-task rows in {path}; images in {args.out / 'images'}")

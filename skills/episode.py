@@ -27,8 +27,9 @@ FOLD_SUCCESS_THRESHOLD = 0.15
 """R_unf (normalised by sqrt(h*w)) under which a fold counts as a success. Chosen from
 pictures (docs/img/fold_threshold.png, made by bench/fold_table.py): on 12 hard shirts the
 folds that look folded scored 0.074-0.111, the nearest that do not (a fold that blew up
-half way, sleeves left out) 0.251-0.266; and the same two folds from the same start end
-0.12-0.18 apart in this sim (docs/sim.md), so 0.10 would fail good folds by noise."""
+half way, sleeves left out) 0.251-0.266. The sim's own noise is of that size: the same two
+folds from one start, run after different histories in a process, ended R_unf 0.12-0.18
+apart (docs/sim.md), so a paper-like 0.10 would fail good folds by noise alone."""
 
 
 REFERENCE_LIFT = 0.12
@@ -45,12 +46,14 @@ def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: f
     """
     plans = FOLD_SEQUENCES[garment]
     errors = []
+    # One cache key for the requested lift, retries included: the next call for the same
+    # fold must find the reference this one settled on.
     for attempt in (lift, lift * 1.4, lift * 0.75):
         def step(o: Any, i: int, attempt: float = attempt) -> Any:
             return plans[i](o.truth["keypoints"], attempt) if i < len(plans) else None
 
         try:
-            return backend.reference_configuration(target, step, key=(garment, attempt))
+            return backend.reference_configuration(target, step, key=(garment, lift))
         except RuntimeError as exc:
             errors.append(f"lift {attempt:.2f}: {exc}")
     raise SkillError("the reference fold failed: " + "; ".join(errors))

@@ -249,8 +249,10 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     from funnels.skills.measure import measure
     import py_trees
 
+    from funnels.robots.sim.tasks import load_tasks
+
     backend = backend or {}
-    category = backend.get("category", "shirt")
+    category = load_tasks(tasks)[index].category  # the fold follows the garment in the file
     if category not in FOLD_PLANS:
         raise ValueError(f"no fold heuristic for category {category!r} (known: {', '.join(FOLD_PLANS)})")
     if start not in FOLD_STARTS:
@@ -278,30 +280,27 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         sim.reset(sim.load_task(tasks, index))
         stored = None
         if references:
-            tag = hashlib.sha1(json.dumps([tasks, target, backend], sort_keys=True).encode()).hexdigest()[:10]
-            stored = Path(references) / f"{index:03d}_{category}_{tag}.npy"
+            stored = _reference_path(references, tasks, index, category, target, backend)
             if stored.exists():
                 from funnels.robots.sim.reference import remember
 
                 remember(sim, _pose(target), (category, REFERENCE_LIFT), np.load(stored))
         reference = reference_fold(sim, _pose(target), category)
         if stored is not None and not stored.exists():
-            stored.parent.mkdir(parents=True, exist_ok=True)
-            np.save(stored.with_suffix(f".{os.getpid()}.npy"), reference)
-            os.replace(stored.with_suffix(f".{os.getpid()}.npy"), stored)  # whole, or not at all
+            _save_reference(stored, reference)
         if images:  # the reference fold, as the camera would see it (the row resets the garment)
             sim.world.set_vertices(reference)
             _save_image(Path(images) / f"{index:03d}_reference.png", sim.observe().rgb)
-        runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(), max_ticks=200_000)
+        _ran(runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(), max_ticks=200_000))
         if start != "crumpled":
             funnel = py_trees.blackboard.Blackboard.storage.get("/funnel") or {}
             result.steps = max(len(funnel.get("history", [])) - 1, 0)
         before = sim.observe()
         result.iou = measure(before, _pose(target))["iou"]
-        folded = runner.run(trees["fold"], sim, NullLog(), max_ticks=200_000)
+        folded = _ran(runner.run(trees["fold"], sim, NullLog(), max_ticks=200_000))
         if folded.status != "SUCCESS":
             result.fold_error = folded.reason
-        measured = runner.run(trees["measure"], sim, NullLog(), max_ticks=1000)
+        measured = _ran(runner.run(trees["measure"], sim, NullLog(), max_ticks=1000))
         if measured.status != "SUCCESS":
             raise RuntimeError(measured.reason)
         fold = py_trees.blackboard.Blackboard.storage["/fold"]
@@ -313,6 +312,13 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     finally:
         sim.close()
     result.wall = time.monotonic() - t0
+    return result
+
+
+def _ran(result: Any) -> Any:
+    """The runner catches Ctrl-C and reports it; here it must end the evaluation."""
+    if result.status == "INTERRUPTED":
+        raise KeyboardInterrupt
     return result
 
 
@@ -335,22 +341,67 @@ def _save_image(path: Path, rgb: np.ndarray) -> None:
 
 
 def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = FOLD_STARTS, workers: int = 2,
-                  ray_address: str | None = None, progress: bool = True, **episode: Any) -> list[FoldResult]:
-    """Every task of the file (or the first ``n``) from each start, in parallel workers."""
+                  ray_address: str | None = None, progress: bool = True, out: Path | None = None,
+                  **episode: Any) -> list[FoldResult]:
+    """Every task of the file (or the first ``n``) from each start, in parallel workers.
+    ``out``: folds.csv there is rewritten after every episode, so Ctrl-C keeps what ran."""
     from funnels.robots.sim.tasks import load_tasks
 
     count = len(load_tasks(tasks))
     path = str(Path(tasks).resolve())
-    # Start-major order: a task's first row stores its reference fold before the others run.
-    jobs = [(path, i, s) for s in starts for i in range(count if n is None else min(n, count))]
+    indices = list(range(count if n is None else min(n, count)))
+    if episode.get("references") and len(starts) > 1:
+        # One reference job per task first, so every row of a task measures against it.
+        keep = {k: episode[k] for k in ("backend", "target", "references") if k in episode}
+        for _ in _map(store_reference_fold, [(path, i) for i in indices], workers, ray_address, keep):
+            pass
+    jobs = [(path, i, s) for s in starts for i in indices]
     results: list[FoldResult] = []
     bar = _bar(progress, len(jobs))
     for result in _map(run_fold_episode, jobs, workers, ray_address, episode):
         results.append(result)
         _tick_fold(bar, result)
+        if out is not None:
+            write_fold_results(results, out)
     if bar is not None:
         bar.close()
     return sorted(results, key=lambda r: (r.index, FOLD_STARTS.index(r.start)))
+
+
+def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | None = None,
+                         target: dict[str, float] | None = None, references: str) -> None:
+    """Compute task ``index``'s reference fold in this (fresh) process and keep it in
+    ``references`` for the rows; a reference that blows up is left for the rows to report."""
+    from funnels.robots.base import make_backend
+    from funnels.robots.sim.tasks import load_tasks
+    from funnels.skills.episode import reference_fold
+
+    target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
+    category = load_tasks(tasks)[index].category
+    stored = _reference_path(references, tasks, index, category, target, backend or {})
+    if stored.exists():
+        return
+    sim = make_backend("sim", backend or {})
+    try:
+        sim.reset(sim.load_task(tasks, index))
+        _save_reference(stored, reference_fold(sim, _pose(target), category))
+    except Exception:  # noqa: BLE001 - the row that needs it reports the reason
+        pass
+    finally:
+        sim.close()
+
+
+def _reference_path(references: str, tasks: str, index: int, category: str, target: dict[str, float],
+                    backend: dict[str, Any]) -> Path:
+    tag = hashlib.sha1(json.dumps([tasks, target, backend], sort_keys=True).encode()).hexdigest()[:10]
+    return Path(references) / f"{index:03d}_{category}_{tag}.npy"
+
+
+def _save_reference(stored: Path, reference: np.ndarray) -> None:
+    stored.parent.mkdir(parents=True, exist_ok=True)
+    tmp = stored.with_suffix(f".{os.getpid()}.npy")
+    np.save(tmp, reference)
+    os.replace(tmp, stored)  # whole, or not at all
 
 
 def _map(fn: Any, jobs: list[tuple], workers: int, ray_address: str | None, kwargs: dict[str, Any]) -> Any:
@@ -441,9 +492,11 @@ def write_fold_results(results: Sequence[FoldResult], out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     path = out / "folds.csv"
     names = list(FoldResult.__dataclass_fields__)
-    with path.open("w", newline="") as fh:
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(names)
         for r in results:
             writer.writerow([getattr(r, k) for k in names])
+    os.replace(tmp, path)  # never a half-written table
     return path

@@ -53,6 +53,14 @@ def test_unknown_start_is_one_line_naming_the_choices(tmp_path: Path, capsys) ->
     assert "--starts" in err and "crumpled, fling, funnel" in err and "flop" in err and len(err.splitlines()) == 1
 
 
+def test_a_file_that_is_not_a_task_file_is_one_line_naming_it(tmp_path: Path, capsys) -> None:
+    tasks = tmp_path / "notes.npz"
+    tasks.write_text("not numpy")
+    assert main(["eval", "fold", "--tasks", str(tasks)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "notes.npz: not a task file" in err and len(err.splitlines()) == 1
+
+
 # The fixed easy task: `--seed 7` with `kind: easy, split: test`. Of easy seeds 1-8, it is
 # the one whose fold succeeded on 13 Dec (the others: fold blow-ups in pybullet, a sleeve
 # tucked under the template's, a missed grasp); see bench/fold_table.py for the rates.
