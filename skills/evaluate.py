@@ -175,23 +175,6 @@ unfolding with flings only, and after the full funnel (canonicalize-align)."""
 
 FOLD_PLANS = {"shirt": ("fold_sleeves", "fold_half"), "pants": ("fold_pants",)}
 
-UNFOLD_TREE = """
-name: eval_unfold
-blackboard: {{target: {target}}}
-root:
-  sequence:
-    - reset_garment: {{tasks: "{tasks}", index: {index}}}
-    - force_success:
-        child:
-          canonicalize_align:
-            target: "{{target}}"
-            until: {until}
-            max_steps: {steps}
-            policy: {policy}
-            primitives: {primitives}
-            metrics: "{{funnel}}"
-"""
-
 RESET_TREE = """
 name: eval_reset
 root:
@@ -262,7 +245,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     until = json.dumps({"iou": stop_iou}) if stop_iou is not None else "{iou: null}"
     texts = {
         "reset": RESET_TREE.format(tasks=tasks, index=index),
-        "unfold": UNFOLD_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until,
+        "unfold": FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until,
                                      steps=fling_steps if start == "fling" else steps, policy=json.dumps(policy),
                                      primitives="fling" if start == "fling" else "both"),
         "fold": FOLD_TREE.format(detector=detector, folds=folds),
@@ -404,6 +387,18 @@ def _save_reference(stored: Path, reference: np.ndarray) -> None:
     os.replace(tmp, stored)  # whole, or not at all
 
 
+def init_ray(workers: int, ray_address: str | None) -> Any:
+    """Ray, joined to ``ray_address`` or started locally with ``workers`` CPUs (once)."""
+    import ray
+
+    if not ray.is_initialized():
+        if ray_address:
+            ray.init(address=ray_address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=max(workers, 1), include_dashboard=False, log_to_driver=False)
+    return ray
+
+
 def _map(fn: Any, jobs: list[tuple], workers: int, ray_address: str | None, kwargs: dict[str, Any]) -> Any:
     """``fn(*job, **kwargs)`` for each job, as they finish: here, or on Ray with a fresh
     worker process per job (pybullet's results depend on what ran before in a process;
@@ -412,13 +407,7 @@ def _map(fn: Any, jobs: list[tuple], workers: int, ray_address: str | None, kwar
         for job in jobs:
             yield fn(*job, **kwargs)
         return
-    import ray
-
-    if not ray.is_initialized():
-        if ray_address:
-            ray.init(address=ray_address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=max(workers, 1), include_dashboard=False, log_to_driver=False)
+    ray = init_ray(workers, ray_address)
     remote = ray.remote(num_cpus=1, max_calls=1)(fn)
     pending = [remote.remote(*job, **kwargs) for job in jobs]
     try:

@@ -928,14 +928,9 @@ class _Pool:
         if workers == 0 and ray_address is None:
             self.local = Collector(plain, 0)
             return
-        import ray
+        from funnels.skills.evaluate import init_ray
 
-        if not ray.is_initialized():
-            if ray_address:
-                ray.init(address=ray_address, log_to_driver=False)
-            else:
-                ray.init(num_cpus=max(workers, 1), include_dashboard=False, log_to_driver=False)
-        self.ray = ray
+        self.ray = ray = init_ray(workers, ray_address)
         remote = ray.remote(num_cpus=1)(Collector)
         self.actors = [remote.remote(plain, i) for i in range(max(workers, 1))]
 
