@@ -229,13 +229,15 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.base import make_backend
     from funnels.skills.episode import REFERENCE_LIFT, reference_fold
+    from funnels.skills.canonicalize import Target
     from funnels.skills.measure import measure
     import py_trees
 
     from funnels.robots.sim.tasks import load_tasks
 
     backend = backend or {}
-    category = load_tasks(tasks)[index].category  # the fold follows the garment in the file
+    task = load_tasks(tasks)[index]
+    category = task.category  # the fold follows the garment in the file
     if category not in FOLD_PLANS:
         raise ValueError(f"no fold heuristic for category {category!r} (known: {', '.join(FOLD_PLANS)})")
     if start not in FOLD_STARTS:
@@ -251,6 +253,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         "fold": FOLD_TREE.format(detector=detector, folds=folds),
         "measure": MEASURE_TREE.format(target=json.dumps(target), category=category),
     }
+    pose = Target.model_validate(target).pose()
     t0 = time.monotonic()
     result = FoldResult(index, start)
     sim = make_backend("sim", backend)
@@ -260,15 +263,15 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
             for name, text in texts.items():
                 (Path(tmp) / f"{name}.yaml").write_text(text)
                 trees[name] = load_tree(Path(tmp) / f"{name}.yaml")
-        sim.reset(sim.load_task(tasks, index))
+        sim.reset(task)
         stored = None
         if references:
             stored = _reference_path(references, tasks, index, category, target, backend)
             if stored.exists():
                 from funnels.robots.sim.reference import remember
 
-                remember(sim, _pose(target), (category, REFERENCE_LIFT), np.load(stored))
-        reference = reference_fold(sim, _pose(target), category)
+                remember(sim, pose, (category, REFERENCE_LIFT), np.load(stored))
+        reference = reference_fold(sim, pose, category)
         if stored is not None and not stored.exists():
             _save_reference(stored, reference)
         if images:  # the reference fold, as the camera would see it (the row resets the garment)
@@ -279,7 +282,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
             funnel = py_trees.blackboard.Blackboard.storage.get("/funnel") or {}
             result.steps = max(len(funnel.get("history", [])) - 1, 0)
         before = sim.observe()
-        result.iou = measure(before, _pose(target))["iou"]
+        result.iou = measure(before, pose)["iou"]
         folded = _ran(runner.run(trees["fold"], sim, NullLog(), max_ticks=200_000))
         if folded.status != "SUCCESS":
             result.fold_error = folded.reason
@@ -303,12 +306,6 @@ def _ran(result: Any) -> Any:
     if result.status == "INTERRUPTED":
         raise KeyboardInterrupt
     return result
-
-
-def _pose(target: dict[str, float]) -> Any:
-    from funnels.robots.base import Pose2D
-
-    return Pose2D(target["x"], target["y"], target["theta"])
 
 
 def _save_images(folder: Path, r: FoldResult, before: np.ndarray, after: np.ndarray) -> None:
@@ -357,17 +354,19 @@ def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | No
     ``references`` for the rows; a reference that blows up is left for the rows to report."""
     from funnels.robots.base import make_backend
     from funnels.robots.sim.tasks import load_tasks
+    from funnels.skills.canonicalize import Target
     from funnels.skills.episode import reference_fold
 
     target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
-    category = load_tasks(tasks)[index].category
+    task = load_tasks(tasks)[index]
+    category = task.category
     stored = _reference_path(references, tasks, index, category, target, backend or {})
     if stored.exists():
         return
     sim = make_backend("sim", backend or {})
     try:
-        sim.reset(sim.load_task(tasks, index))
-        _save_reference(stored, reference_fold(sim, _pose(target), category))
+        sim.reset(task)
+        _save_reference(stored, reference_fold(sim, Target.model_validate(target).pose(), category))
     except Exception:  # noqa: BLE001 - the row that needs it reports the reason
         pass
     finally:
