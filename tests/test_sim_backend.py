@@ -179,6 +179,55 @@ def test_blow_up_is_detected_and_the_last_good_state_restored(backend: SimBacken
     assert not backend.world.holding()
 
 
+def test_blow_up_after_the_release_is_undone_and_the_motion_goes_on(backend: SimBackend) -> None:
+    """Folds blow up in their retreat (the stacked layers, not the action): once nothing is
+    held, the last good state comes back and the motion ends as it would have."""
+    kept = backend.fault_limits.recoveries_after_release
+    try:
+        for recoveries, expected in ((1, MotionStatus.SUCCESS), (0, MotionStatus.FAILURE)):
+            backend.fault_limits.recoveries_after_release = recoveries
+            backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+            kp = backend.observe().truth["keypoints"]
+            m = backend.start(PickPlace(pick=tuple(kp["left_waist"]), place=(-0.1, -0.1, 0.0), lift=0.1))
+            while m.plan.phase_at(m.t) != "retreat":
+                assert m.poll() is MotionStatus.RUNNING, m.reason
+            bad = backend.world.vertices()
+            bad[5] += (0.0, 0.0, 3.0)
+            backend.world.set_vertices(bad)
+            backend.monitor.settled = False  # the cloth is still moving after the release
+            assert run(m) is expected, m.reason
+            assert np.all(backend.world.vertices()[:, 2] < 0.5)  # the thrown vertex is back
+            if expected is MotionStatus.SUCCESS:
+                assert len(backend.last_motion_info["recovered"]) == 1
+                assert "retreat" in backend.last_motion_info["recovered"][0]
+            else:
+                assert "blew up" in m.reason
+    finally:
+        backend.fault_limits.recoveries_after_release = kept
+
+
+def test_pick_place_steps_physics_at_the_finer_time_step(backend: SimBackend, monkeypatch) -> None:
+    """Folds run at time_step / pick_place_substeps (four-layer folds blew up at 1/240 s);
+    other motions at the world's time step."""
+    import pybullet
+
+    calls = []
+    real = pybullet.stepSimulation
+    monkeypatch.setattr(pybullet, "stepSimulation", lambda **kw: (calls.append(1), real(**kw))[1])
+    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+    kp = backend.observe().truth["keypoints"]
+    for action, substeps in ((PickPlace(pick=tuple(kp["left_waist"]), place=(-0.1, -0.1, 0.0), lift=0.05), 2),
+                             (Fling(left=tuple(kp["left_shoulder"]), right=tuple(kp["right_shoulder"]),
+                                    direction=(0.0, -1.0), place=(0.0, 0.15)), 1)):
+        calls.clear()
+        assert backend.substeps_for(action) == substeps
+        m = backend.start(action)
+        run(m)
+        assert len(calls) == substeps * backend.last_motion_info["physics_steps"] > 0
+    with pytest.raises(ValueError, match="pick_place_substeps"):
+        SimBackend(pick_place_substeps=0)
+
+
 def test_monitor_flags_non_finite_and_off_table(backend: SimBackend) -> None:
     backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
     mon = ClothMonitor(backend)

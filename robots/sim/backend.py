@@ -58,6 +58,9 @@ class SimBackend:
         plan_sample: seconds between IK samples when checking a plan.
         grasp_radius / grasp_fallback: anchor vertices within this of a grasp point /
             else the nearest one within the fallback (m).
+        grasp_ring: also anchor the grasped vertices' mesh neighbours this many edges out.
+        pick_place_substeps: physics steps per world time step while a pick&place (folds
+            included) runs: four-layer folds blew up at 1/240 s where 1/480 s held.
         world / kinematics / plans / camera / faults / settle / generation: the
             sub-configs (dataclasses or dicts of their fields).
     """
@@ -78,6 +81,8 @@ class SimBackend:
         plan_sample: float = 0.05,
         grasp_radius: float = 0.01,
         grasp_fallback: float = 0.04,
+        grasp_ring: int = 0,
+        pick_place_substeps: int = 2,
         world: WorldConfig | dict | None = None,
         kinematics: KinematicsConfig | dict | None = None,
         plans: PlanConfig | dict | None = None,
@@ -100,6 +105,10 @@ class SimBackend:
         self.plan_sample = plan_sample
         self.grasp_radius = grasp_radius
         self.grasp_fallback = grasp_fallback
+        self.grasp_ring = grasp_ring
+        if pick_place_substeps < 1:
+            raise ValueError(f"pick_place_substeps must be >= 1, not {pick_place_substeps}")
+        self.pick_place_substeps = pick_place_substeps
         self.world = SimWorld(_cfg(WorldConfig, world))
         self.kin = DualArm(_cfg(KinematicsConfig, kinematics))
         self.plan_config = _cfg(PlanConfig, plans)
@@ -238,10 +247,14 @@ class SimBackend:
             times, paths = plan.sample(self.plan_sample)
             q, reason = self.kin.solve(times, paths, self._q)
             if not reason:
-                self._motion = SimMotion(self, plan, times, q, name)
+                self._motion = SimMotion(self, plan, times, q, name, substeps=self.substeps_for(action))
                 return self._motion
             reasons.append(reason)
         return DoneMotion(MotionStatus.FAILURE, f"{name} is infeasible: " + "; ".join(reasons))
+
+    def substeps_for(self, action: Action) -> int:
+        """Physics steps per world time step for ``action`` (see ``pick_place_substeps``)."""
+        return self.pick_place_substeps if isinstance(action, (PickPlace, DualPickPlace)) else 1
 
     def load_task(self, path: str, index: int = 0) -> Task:
         """Task ``index`` of a task file (``funnels tasks generate``)."""

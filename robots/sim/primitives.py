@@ -44,6 +44,10 @@ class FaultLimits:
             top half over the bottom one; blow-ups 13x to thousands).
         off_table: how far (m) beyond the table edge a vertex may hang.
         min_z: any vertex below this height (m) fell off the table or through it.
+        recoveries_after_release: a blow-up once both grippers have let go is the
+            stacked layers' self-collision, not the action (folds blew up in their
+            retreat, measured): the last good state is restored and the motion goes on,
+            this many times at most; before the release a blow-up fails the motion.
     """
 
     max_speed: float = 15.0
@@ -51,6 +55,7 @@ class FaultLimits:
     max_stretch: float = 12.0
     off_table: float = 0.3
     min_z: float = -0.15
+    recoveries_after_release: int = 3
 
 
 @dataclass
@@ -133,11 +138,13 @@ class SimMotion:
         times: (T,) sample times of the joint trajectories.
         q: arm -> (T, 6) joint trajectories along the plan.
         name: for reasons and logs.
+        substeps: physics steps per world time step (finer for pick&place).
     """
 
     def __init__(self, backend: "SimBackend", plan: Plan, times: np.ndarray,
-                 q: dict[str, np.ndarray], name: str) -> None:
+                 q: dict[str, np.ndarray], name: str, substeps: int = 1) -> None:
         self.b = backend
+        self.substeps = substeps
         self.plan = plan
         self.times = times
         self.q = q
@@ -148,6 +155,7 @@ class SimMotion:
         self.settle_time = 0.0
         self._next_event = 0
         self.missed: list[str] = []
+        self.recovered: list[str] = []  # blow-ups after the release, undone (FaultLimits)
         self.ticks = 0
         self.steps = 0
         self.physics_steps = 0
@@ -211,10 +219,13 @@ class SimMotion:
         b._clock += dt
         self.steps += 1
         if w.holding() or not b.monitor.settled or self.plan.tool == "iron":
-            w.step()
+            w.step(self.substeps)
             self.physics_steps += 1
             fault = b.monitor.after_step(w.vertices())
-            if fault:
+            if fault and self._released() and len(self.recovered) < b.fault_limits.recoveries_after_release:
+                self.recovered.append(f"{fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)})")
+                b._restore_last_good()
+            elif fault:
                 self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
                            "restored the last good state", restore=True)
                 return True
@@ -226,10 +237,15 @@ class SimMotion:
                 return True
         return False
 
+    def _released(self) -> bool:
+        """Every gripper event of the plan is done and nothing is held."""
+        return self._next_event >= len(self.plan.events) and not self.b.world.holding()
+
     def _handle(self, ev) -> None:
         w = self.b.world
         if ev.close:
-            n = w.grasp(ev.arm, np.asarray(ev.point), radius=self.b.grasp_radius, fallback=self.b.grasp_fallback)
+            n = w.grasp(ev.arm, np.asarray(ev.point), radius=self.b.grasp_radius, fallback=self.b.grasp_fallback,
+                        ring=self.b.grasp_ring)
             if n == 0:
                 self.missed.append(f"{ev.arm} gripper found no cloth within {self.b.grasp_fallback * 100:.0f} cm "
                                    f"of {np.round(ev.point, 3).tolist()}")
@@ -256,7 +272,7 @@ class SimMotion:
 
     def info(self) -> dict[str, Any]:
         return dict(ticks=self.ticks, steps=self.steps, physics_steps=self.physics_steps,
-                    plan_time=self.plan.duration, settle_time=self.settle_time)
+                    plan_time=self.plan.duration, settle_time=self.settle_time, recovered=list(self.recovered))
 
 
 def _stroke_yaw(plan: Plan) -> float:

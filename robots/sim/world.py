@@ -108,6 +108,7 @@ class SimWorld:
         self.board: int | None = None
         self._obj_dir = tempfile.mkdtemp(prefix="funnels_sim_")
         self.steps = 0
+        self._dt = self.config.time_step
 
     # ------------------------------------------------------------------------ build
     def load(self, garment: Garment, positions: np.ndarray | None = None, scene: str = "table") -> None:
@@ -129,6 +130,7 @@ class SimWorld:
         p.setGravity(0, 0, -9.81, physicsClientId=cid)
         p.setPhysicsEngineParameter(sparseSdfVoxelSize=0.25, physicsClientId=cid)
         p.setTimeStep(cfg.time_step, physicsClientId=cid)
+        self._dt = cfg.time_step
         hx, hy = cfg.table_half
         # A thick slab: falling cloth tunnelled through a 10 cm table top (measured).
         th = cfg.table_thickness
@@ -200,8 +202,14 @@ class SimWorld:
         # (passing flags=MESH_DATA_SIMULATION_MESH makes pybullet 3.2.7 refuse the call)
         self.p.resetMeshData(self.body, vertices=pos.tolist(), physicsClientId=self.client)
 
-    def step(self) -> None:
-        self.p.stepSimulation(physicsClientId=self.client)
+    def step(self, substeps: int = 1) -> None:
+        """Advance one ``time_step``, in ``substeps`` equal physics steps."""
+        dt = self.config.time_step / substeps
+        if dt != self._dt:
+            self.p.setTimeStep(dt, physicsClientId=self.client)
+            self._dt = dt
+        for _ in range(substeps):
+            self.p.stepSimulation(physicsClientId=self.client)
         self.steps += 1
 
     # -------------------------------------------------------------------- grippers
@@ -210,12 +218,16 @@ class SimWorld:
             self.grippers[arm], list(map(float, position)), [0, 0, 0, 1], physicsClientId=self.client
         )
 
-    def grasp(self, arm: str, point: np.ndarray, radius: float = 0.02, fallback: float = 0.04) -> int:
+    def grasp(self, arm: str, point: np.ndarray, radius: float = 0.02, fallback: float = 0.04,
+              ring: int = 0) -> int:
         """Anchor every vertex within ``radius`` of ``point`` to ``arm``'s gripper.
 
         If none is that close, the nearest vertex within ``fallback`` is taken (the
         vertex spacing is ~3 cm, so a point inside a triangle can be 2 cm from all three
-        corners). Returns how many vertices were grasped (0: missed).
+        corners). ``ring`` > 0 adds the grasped vertices' mesh neighbours up to that many
+        edges away (and within ``fallback`` of the point): a pinch of the surface there,
+        never a layer that merely lies close by. Returns how many vertices were grasped
+        (0: missed).
         """
         self.release(arm)
         point = np.asarray(point, dtype=np.float64)
@@ -224,6 +236,10 @@ class SimWorld:
         ids = np.flatnonzero(d <= radius)
         if len(ids) == 0 and d.min() <= fallback:
             ids = np.array([int(d.argmin())])
+        edges = self._neighbours() if ring else None
+        for _ in range(ring if len(ids) else 0):
+            near = np.unique(edges[np.isin(edges[:, 0], ids), 1])
+            ids = np.union1d(ids, near[d[near] <= fallback])
         self.move_gripper(arm, point)
         self.anchors[arm] = [
             self.p.createSoftBodyAnchor(self.body, int(i), self.grippers[arm], -1, physicsClientId=self.client)
@@ -232,6 +248,13 @@ class SimWorld:
         if len(ids):
             self.grasped[arm] = ids
         return len(ids)
+
+    def _neighbours(self) -> np.ndarray:
+        """Directed mesh edges (2E, 2) of the loaded garment, cached per garment."""
+        if getattr(self, "_edges_of", None) is not self.garment:
+            e, _ = rest_edge_lengths(self.garment)
+            self._edges, self._edges_of = np.concatenate([e, e[:, ::-1]]), self.garment
+        return self._edges
 
     def release(self, arm: str) -> None:
         for c in self.anchors.get(arm, []):

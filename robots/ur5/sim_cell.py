@@ -76,8 +76,8 @@ class SimCellCamera:
 class _CellMotion:
     """A UR5 motion whose every poll first advances the simulated cell by one tick."""
 
-    def __init__(self, cell: "SimulatedCellBackend", inner: Any) -> None:
-        self.cell, self.inner = cell, inner
+    def __init__(self, cell: "SimulatedCellBackend", inner: Any, substeps: int = 1) -> None:
+        self.cell, self.inner, self.substeps = cell, inner, substeps
         self.status = MotionStatus.RUNNING
         self.reason = ""
         self._settle = 0.0
@@ -86,7 +86,7 @@ class _CellMotion:
         if self.status is not MotionStatus.RUNNING:
             return self.status
         cell = self.cell
-        fault = cell.step_cell(cell.tick_time)
+        fault = cell.step_cell(cell.tick_time, self.substeps)
         if fault:
             self.inner.cancel()
             cell.stop_all()
@@ -168,9 +168,10 @@ class SimulatedCellBackend(UR5Backend):
         if self._active is None:
             self.step_cell(dt)
 
-    def step_cell(self, dt: float) -> str:
+    def step_cell(self, dt: float, substeps: int = 1) -> str:
         """Advance the cell by ``dt``: controllers integrate, the grippers follow their TCPs,
-        physics steps. Returns the cloth fault that ended it (state restored), or ""."""
+        physics steps (``substeps`` per time step, as the sim backend's motion would).
+        Returns the cloth fault that ended it (state restored), or ""."""
         sim, world = self.sim, self.sim.world
         ts = world.config.time_step
         for _ in range(max(1, int(round(dt / ts)))):
@@ -188,7 +189,7 @@ class SimulatedCellBackend(UR5Backend):
                     world.release(arm)
                 self._grips[arm] = closed
             if world.holding() or not sim.monitor.settled:
-                world.step()
+                world.step(substeps)
                 fault = sim.monitor.after_step(world.vertices())
                 if fault:
                     world.release_all()
@@ -204,7 +205,7 @@ class SimulatedCellBackend(UR5Backend):
         motion = super().start(action)
         if isinstance(motion, DoneMotion):
             return motion  # refused before anything moved
-        wrapped = _CellMotion(self, motion)
+        wrapped = _CellMotion(self, motion, self.sim.substeps_for(action))
         self._active = wrapped
         return wrapped
 
