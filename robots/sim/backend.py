@@ -58,7 +58,6 @@ class SimBackend:
         plan_sample: seconds between IK samples when checking a plan.
         grasp_radius / grasp_fallback: anchor vertices within this of a grasp point /
             else the nearest one within the fallback (m).
-        grasp_ring: also anchor the grasped vertices' mesh neighbours this many edges out.
         pick_place_substeps: physics steps per world time step while a pick&place (folds
             included) runs: four-layer folds blew up at 1/240 s where 1/480 s held.
         world / kinematics / plans / camera / faults / settle / generation: the
@@ -81,7 +80,6 @@ class SimBackend:
         plan_sample: float = 0.05,
         grasp_radius: float = 0.01,
         grasp_fallback: float = 0.04,
-        grasp_ring: int = 0,
         pick_place_substeps: int = 2,
         world: WorldConfig | dict | None = None,
         kinematics: KinematicsConfig | dict | None = None,
@@ -105,7 +103,6 @@ class SimBackend:
         self.plan_sample = plan_sample
         self.grasp_radius = grasp_radius
         self.grasp_fallback = grasp_fallback
-        self.grasp_ring = grasp_ring
         if pick_place_substeps < 1:
             raise ValueError(f"pick_place_substeps must be >= 1, not {pick_place_substeps}")
         self.pick_place_substeps = pick_place_substeps

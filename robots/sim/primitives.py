@@ -244,8 +244,7 @@ class SimMotion:
     def _handle(self, ev) -> None:
         w = self.b.world
         if ev.close:
-            n = w.grasp(ev.arm, np.asarray(ev.point), radius=self.b.grasp_radius, fallback=self.b.grasp_fallback,
-                        ring=self.b.grasp_ring)
+            n = w.grasp(ev.arm, np.asarray(ev.point), radius=self.b.grasp_radius, fallback=self.b.grasp_fallback)
             if n == 0:
                 self.missed.append(f"{ev.arm} gripper found no cloth within {self.b.grasp_fallback * 100:.0f} cm "
                                    f"of {np.round(ev.point, 3).tolist()}")

@@ -218,16 +218,12 @@ class SimWorld:
             self.grippers[arm], list(map(float, position)), [0, 0, 0, 1], physicsClientId=self.client
         )
 
-    def grasp(self, arm: str, point: np.ndarray, radius: float = 0.02, fallback: float = 0.04,
-              ring: int = 0) -> int:
+    def grasp(self, arm: str, point: np.ndarray, radius: float = 0.02, fallback: float = 0.04) -> int:
         """Anchor every vertex within ``radius`` of ``point`` to ``arm``'s gripper.
 
         If none is that close, the nearest vertex within ``fallback`` is taken (the
         vertex spacing is ~3 cm, so a point inside a triangle can be 2 cm from all three
-        corners). ``ring`` > 0 adds the grasped vertices' mesh neighbours up to that many
-        edges away (and within ``fallback`` of the point): a pinch of the surface there,
-        never a layer that merely lies close by. Returns how many vertices were grasped
-        (0: missed).
+        corners). Returns how many vertices were grasped (0: missed).
         """
         self.release(arm)
         point = np.asarray(point, dtype=np.float64)
@@ -236,10 +232,6 @@ class SimWorld:
         ids = np.flatnonzero(d <= radius)
         if len(ids) == 0 and d.min() <= fallback:
             ids = np.array([int(d.argmin())])
-        edges = self._neighbours() if ring else None
-        for _ in range(ring if len(ids) else 0):
-            near = np.unique(edges[np.isin(edges[:, 0], ids), 1])
-            ids = np.union1d(ids, near[d[near] <= fallback])
         self.move_gripper(arm, point)
         self.anchors[arm] = [
             self.p.createSoftBodyAnchor(self.body, int(i), self.grippers[arm], -1, physicsClientId=self.client)
@@ -248,13 +240,6 @@ class SimWorld:
         if len(ids):
             self.grasped[arm] = ids
         return len(ids)
-
-    def _neighbours(self) -> np.ndarray:
-        """Directed mesh edges (2E, 2) of the loaded garment, cached per garment."""
-        if getattr(self, "_edges_of", None) is not self.garment:
-            e, _ = rest_edge_lengths(self.garment)
-            self._edges, self._edges_of = np.concatenate([e, e[:, ::-1]]), self.garment
-        return self._edges
 
     def release(self, arm: str) -> None:
         for c in self.anchors.get(arm, []):
