@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any, Literal
 
 import numpy as np
@@ -96,9 +97,31 @@ class MeasureFoldParams(BaseModel):
     result: str = Output("{fold}", description="{success, r_unf, r_ca, threshold}")
 
 
+def _reference_job(backend: Any, *, target: Pose2D, garment: str, lift: float) -> None:
+    """What a prefetching worker runs (module level, so it pickles)."""
+    reference_fold(backend, target, garment, lift)
+
+
 @register("measure_fold", params=MeasureFoldParams)
 class MeasureFold(FunnelsBehaviour):
-    """Fold success: R_unf against the simulator's reference fold, under a threshold."""
+    """Fold success: R_unf against the simulator's reference fold, under a threshold.
+
+    On a backend that can (the sim), the reference fold is computed in a second process
+    as soon as the garment is reset, so it is ready, or nearly, when the fold ends.
+    """
+
+    def on_setup(self) -> None:
+        if hasattr(self.backend, "on_reset") and hasattr(self.backend, "prefetch_reference"):
+            self.backend.on_reset(self._prefetch)
+
+    def _prefetch(self) -> None:
+        p: MeasureFoldParams = self.params  # type: ignore[assignment]
+        try:
+            target = Target.model_validate(self.read("target")).pose()
+        except Exception:  # noqa: BLE001 - not known yet (written later): measured in place
+            return
+        self.backend.prefetch_reference(target, (p.garment, p.lift),
+                                        partial(_reference_job, target=target, garment=p.garment, lift=p.lift))
 
     def on_update(self) -> Status:
         p: MeasureFoldParams = self.params  # type: ignore[assignment]

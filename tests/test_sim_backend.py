@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from funnels.robots.base import Backend, Fling, Home, IronStroke, MotionStatus, PickPlace, make_backend
+from funnels.robots.base import Backend, Fling, Home, IronStroke, MotionStatus, PickPlace, Pose2D, make_backend
 from funnels.robots.sim.backend import SimBackend
 from funnels.robots.sim.camera import cloth_mask_from_rgb
 from funnels.robots.sim.garments import CATEGORIES, make_garment
@@ -226,6 +226,37 @@ def test_pick_place_steps_physics_at_the_finer_time_step(backend: SimBackend, mo
         assert len(calls) == substeps * backend.last_motion_info["physics_steps"] > 0
     with pytest.raises(ValueError, match="pick_place_substeps"):
         SimBackend(pick_place_substeps=0)
+
+
+def _settle_only(sim: SimBackend) -> None:
+    """A reference job without actions: the canonical garment at the target, settled."""
+    sim.reference_configuration(Pose2D(0.05, 0.0, 0.0), lambda obs, i: None, key="settled")
+
+
+def test_a_prefetched_reference_comes_from_the_second_process() -> None:
+    """measure_fold's reference is computed beside the run once the garment is reset; the
+    run then uses it without simulating it itself."""
+    from funnels.robots.sim import reference
+
+    b = SimBackend(image_size=64, generation=CHEAP)
+    try:
+        b.reset(make_task("shirt", "canonical", 0, 0, world=b.world))
+        target = Pose2D(0.05, 0.0, 0.0)
+        b.prefetch_reference(target, "settled", _settle_only)
+        steps = b.world.steps
+        got = b.reference_configuration(target, lambda obs, i: None, key="settled")
+        assert b.world.steps == steps  # nothing simulated here
+        assert np.isfinite(got).all() and abs(got[:, 0].mean() - 0.05) < 0.02
+        fresh = SimBackend(image_size=64, generation=CHEAP)
+        try:  # what this process computes in place (pybullet's history dependence: not exact)
+            fresh.reset(b.task)
+            reference._REFERENCES.clear()
+            here = fresh.reference_configuration(target, lambda obs, i: None, key="settled")
+            assert np.linalg.norm(here - got, axis=1).mean() < 0.005
+        finally:
+            fresh.close()
+    finally:
+        b.close()
 
 
 def test_monitor_flags_non_finite_and_off_table(backend: SimBackend) -> None:

@@ -92,6 +92,7 @@ class SimBackend:
     ) -> None:
         if unknown:
             raise TypeError(f"SimBackend got unknown config keys: {', '.join(sorted(unknown))}")
+        self._config = {k: v for k, v in locals().items() if k not in ("self", "unknown", "__class__")}
         self.seed = seed
         self.category = category
         self.kind = kind
@@ -124,6 +125,8 @@ class SimBackend:
         self.garment: Garment | None = None
         self._goal_cache: dict[int, np.ndarray] = {}
         self.last_motion_info: dict[str, Any] = {}
+        self._pool: Any = None
+        self._reset_hooks: list[Any] = []
 
     # ------------------------------------------------------------------- protocol
     def time(self) -> float:
@@ -173,6 +176,8 @@ class SimBackend:
         self._ee = self.kin.home_positions()
         self._clock = 0.0
         self._log_state()
+        for hook in self._reset_hooks:
+            hook()
 
     def observe(self, image_size: int | None = None, camera: CameraModel | None = None) -> Observation:
         """Top-down RGB-D (``image_size`` px, default the backend's; or through another
@@ -270,7 +275,36 @@ class SimBackend:
 
     def close(self) -> None:
         self._cancel_running()
+        if self._pool is not None:  # a reference still being computed is not needed any more
+            from .reference import forget_pending
+
+            forget_pending()
+            self._pool.terminate()
+            self._pool = None
         self.world.close()
+
+    def config_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments this backend was built with (a copy builds an equal one)."""
+        return dict(self._config)
+
+    def reference_pool(self) -> Any:
+        """One worker process for references computed beside the run (see reference.prefetch)."""
+        if self._pool is None:
+            import multiprocessing
+
+            # spawn: a fork would copy this process's pybullet state, on which results depend
+            self._pool = multiprocessing.get_context("spawn").Pool(1)
+        return self._pool
+
+    def prefetch_reference(self, target: Any, key: Any, job: Any) -> None:
+        """Compute a reference configuration in a second process now (see reference.prefetch)."""
+        from .reference import prefetch
+
+        prefetch(self, target, key, job)
+
+    def on_reset(self, hook: Any) -> None:
+        """Call ``hook()`` after every reset (a skill that can start work once the task is known)."""
+        self._reset_hooks.append(hook)
 
     def attach_log(self, log: Any) -> None:
         """Log ``world/cloth`` and the arm joints each tick through ``log`` (or None)."""

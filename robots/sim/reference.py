@@ -19,6 +19,7 @@ if TYPE_CHECKING:
     from .backend import SimBackend
 
 StepFn = Callable[[Observation, int], "Action | None"]
+Job = Callable[["SimBackend"], np.ndarray]
 MAX_POLLS = 5000  # a motion is a few hundred polls; this only guards against a hang
 # Reference folds already computed in this process, by (garment instance, target, fold,
 # world): an evaluation measures several starts of one task against the same reference,
@@ -49,6 +50,8 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
     if task is None or backend.garment is None:
         raise RuntimeError("reference_configuration needs a reset backend")
     cache_key = None if key is None else _cache_key(backend, target, key)
+    if cache_key in _PENDING:
+        _collect(backend, cache_key)
     if cache_key in _REFERENCES:
         return _REFERENCES[cache_key].copy()
     saved_vertices = world.vertices().copy()
@@ -98,3 +101,47 @@ def _keep(cache_key: tuple, vertices: np.ndarray) -> None:
     if len(_REFERENCES) >= _MAX_REFERENCES:
         _REFERENCES.pop(next(iter(_REFERENCES)))
     _REFERENCES[cache_key] = vertices.copy()
+
+
+# ------------------------------------------------------------------------ prefetching
+# References being computed in a second process while the tree runs (prefetch): the
+# reference needs only the task, and the run's own motions keep one core busy.
+_PENDING: dict[tuple, object] = {}
+
+
+def prefetch(backend: "SimBackend", target: Pose2D, key: Hashable, job: Job) -> None:
+    """Start ``job(fresh_backend)`` (which must leave the reference for ``target`` and ``key``
+    in that backend's cache, as :func:`reference_configuration` does) in a worker process,
+    on a fresh backend with this one's config and task. The next reference_configuration
+    call for the same target and key waits for it instead of simulating here; if the
+    worker fails, it simulates here as before."""
+    cache_key = _cache_key(backend, target, key)
+    if cache_key in _REFERENCES or cache_key in _PENDING:
+        return
+    pool = backend.reference_pool()
+    _PENDING[cache_key] = pool.apply_async(_run_job, (backend.config_kwargs(), backend.task, target, key, job))
+
+
+def _run_job(config: dict, task: object, target: Pose2D, key: Hashable, job: Job) -> np.ndarray:
+    from .backend import SimBackend
+
+    sim = SimBackend(**config)
+    try:
+        sim.reset(task)
+        job(sim)
+        return _REFERENCES[_cache_key(sim, target, key)]
+    finally:
+        sim.close()
+
+
+def _collect(backend: "SimBackend", cache_key: tuple) -> None:
+    pending = _PENDING.pop(cache_key)
+    try:
+        _keep(cache_key, np.asarray(pending.get(), dtype=np.float64))  # type: ignore[attr-defined]
+    except Exception:  # noqa: BLE001 - the caller simulates it here and reports its own reason
+        pass
+
+
+def forget_pending() -> None:
+    """Drop the references still being computed (their worker pool is being closed)."""
+    _PENDING.clear()
