@@ -293,7 +293,7 @@ class SimBackend:
             import multiprocessing
 
             # spawn: a fork would copy this process's pybullet state, on which results depend
-            self._pool = multiprocessing.get_context("spawn").Pool(1)
+            self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=_ignore_sigint)
         return self._pool
 
     def prefetch_reference(self, target: Any, key: Any, job: Any) -> None:
@@ -386,6 +386,13 @@ class SimBackend:
     def _log_tick(self, motion: SimMotion) -> None:
         if self.log is not None:
             self._log_state(motion.joint_positions())
+
+
+def _ignore_sigint() -> None:
+    """Ctrl-C is the run's to handle: it closes the backend, which ends the worker."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _cfg(cls, value):
