@@ -125,7 +125,7 @@ class SimBackend:
         self.garment: Garment | None = None
         self._goal_cache: dict[int, np.ndarray] = {}
         self.last_motion_info: dict[str, Any] = {}
-        self._pool: Any = None
+        self.pending_references: dict[tuple, Any] = {}  # reference.Prefetch by cache key
         self._reset_hooks: list[Any] = []
 
     # ------------------------------------------------------------------- protocol
@@ -275,26 +275,14 @@ class SimBackend:
 
     def close(self) -> None:
         self._cancel_running()
-        if self._pool is not None:  # a reference still being computed is not needed any more
-            from .reference import forget_pending
-
-            forget_pending()
-            self._pool.terminate()
-            self._pool = None
+        for pending in self.pending_references.values():  # not needed any more
+            pending.cancel()
+        self.pending_references.clear()
         self.world.close()
 
     def config_kwargs(self) -> dict[str, Any]:
         """The keyword arguments this backend was built with (a copy builds an equal one)."""
         return dict(self._config)
-
-    def reference_pool(self) -> Any:
-        """One worker process for references computed beside the run (see reference.prefetch)."""
-        if self._pool is None:
-            import multiprocessing
-
-            # spawn: a fork would copy this process's pybullet state, on which results depend
-            self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=_ignore_sigint)
-        return self._pool
 
     def prefetch_reference(self, target: Any, key: Any, job: Any) -> None:
         """Compute a reference configuration in a second process now (see reference.prefetch)."""
@@ -386,13 +374,6 @@ class SimBackend:
     def _log_tick(self, motion: SimMotion) -> None:
         if self.log is not None:
             self._log_state(motion.joint_positions())
-
-
-def _ignore_sigint() -> None:
-    """Ctrl-C is the run's to handle: it closes the backend, which ends the worker."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _cfg(cls, value):

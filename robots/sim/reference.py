@@ -9,6 +9,12 @@ keypoints) to completion, reads the vertices, and puts the world back as it was.
 
 from __future__ import annotations
 
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import tempfile
 from typing import TYPE_CHECKING, Callable, Hashable
 
 import numpy as np
@@ -50,7 +56,7 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
     if task is None or backend.garment is None:
         raise RuntimeError("reference_configuration needs a reset backend")
     cache_key = None if key is None else _cache_key(backend, target, key)
-    if cache_key in _PENDING:
+    if cache_key in backend.pending_references:
         _collect(backend, cache_key)
     if cache_key in _REFERENCES:
         return _REFERENCES[cache_key].copy()
@@ -104,44 +110,75 @@ def _keep(cache_key: tuple, vertices: np.ndarray) -> None:
 
 
 # ------------------------------------------------------------------------ prefetching
-# References being computed in a second process while the tree runs (prefetch): the
-# reference needs only the task, and the run's own motions keep one core busy.
-_PENDING: dict[tuple, object] = {}
+# A reference needs only the task, and the run's own motions keep one core busy: it can be
+# computed in a second process while the tree runs. A plain subprocess (not
+# multiprocessing): it never re-runs the caller's main module, and one that dies is a
+# return code, not a hang.
+class Prefetch:
+    """One reference being computed by a child process."""
+
+    def __init__(self, args: tuple) -> None:
+        self.folder = tempfile.mkdtemp(prefix="funnels_reference_")
+        with open(os.path.join(self.folder, "job.pkl"), "wb") as f:
+            pickle.dump(args, f)
+        # This process's import path, so the job unpickles there; its own session: Ctrl-C
+        # is the run's to handle (closing the backend ends the child).
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        self.process = subprocess.Popen([sys.executable, "-m", __name__, self.folder], env=env,
+                                        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.DEVNULL, start_new_session=True)
+
+    def result(self) -> np.ndarray | None:
+        """Wait for it: the reference, or None when the child failed."""
+        try:
+            if self.process.wait() == 0:
+                return np.load(os.path.join(self.folder, "reference.npy"))
+            return None
+        finally:
+            shutil.rmtree(self.folder, ignore_errors=True)
+
+    def cancel(self) -> None:
+        self.process.kill()
+        self.process.wait()
+        shutil.rmtree(self.folder, ignore_errors=True)
 
 
 def prefetch(backend: "SimBackend", target: Pose2D, key: Hashable, job: Job) -> None:
     """Start ``job(fresh_backend)`` (which must leave the reference for ``target`` and ``key``
-    in that backend's cache, as :func:`reference_configuration` does) in a worker process,
+    in that backend's cache, as :func:`reference_configuration` does) in a child process,
     on a fresh backend with this one's config and task. The next reference_configuration
     call for the same target and key waits for it instead of simulating here; if the
-    worker fails, it simulates here as before."""
+    child fails, it simulates here as before."""
     cache_key = _cache_key(backend, target, key)
-    if cache_key in _REFERENCES or cache_key in _PENDING:
+    if cache_key in _REFERENCES or cache_key in backend.pending_references:
         return
-    pool = backend.reference_pool()
-    _PENDING[cache_key] = pool.apply_async(_run_job, (backend.config_kwargs(), backend.task, target, key, job))
+    backend.pending_references[cache_key] = Prefetch((backend.config_kwargs(), backend.task, target, key, job))
 
 
-def _run_job(config: dict, task: object, target: Pose2D, key: Hashable, job: Job) -> np.ndarray:
+def _collect(backend: "SimBackend", cache_key: tuple) -> None:
+    result = backend.pending_references.pop(cache_key).result()
+    if result is not None:
+        _keep(cache_key, np.asarray(result, dtype=np.float64))
+
+
+def _child(folder: str) -> int:
     from .backend import SimBackend
 
+    with open(os.path.join(folder, "job.pkl"), "rb") as f:
+        config, task, target, key, job = pickle.load(f)
     sim = SimBackend(**config)
     try:
         sim.reset(task)
         job(sim)
-        return _REFERENCES[_cache_key(sim, target, key)]
+        tmp = os.path.join(folder, "reference.tmp.npy")
+        np.save(tmp, _REFERENCES[_cache_key(sim, target, key)])
+        os.replace(tmp, os.path.join(folder, "reference.npy"))  # whole, or not at all
+        return 0
     finally:
         sim.close()
 
 
-def _collect(backend: "SimBackend", cache_key: tuple) -> None:
-    pending = _PENDING.pop(cache_key)
-    try:
-        _keep(cache_key, np.asarray(pending.get(), dtype=np.float64))  # type: ignore[attr-defined]
-    except Exception:  # noqa: BLE001 - the caller simulates it here and reports its own reason
-        pass
+if __name__ == "__main__":
+    from funnels.robots.sim.reference import _child as child  # the package's module, not __main__
 
-
-def forget_pending() -> None:
-    """Drop the references still being computed (their worker pool is being closed)."""
-    _PENDING.clear()
+    sys.exit(child(sys.argv[1]))
