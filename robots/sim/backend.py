@@ -92,6 +92,8 @@ class SimBackend:
     ) -> None:
         if unknown:
             raise TypeError(f"SimBackend got unknown config keys: {', '.join(sorted(unknown))}")
+        # The arguments as given (only they are in locals() here), to build an equal backend
+        # in another process (reference prefetch).
         self._config = {k: v for k, v in locals().items() if k not in ("self", "unknown", "__class__")}
         self.seed = seed
         self.category = category
