@@ -120,8 +120,11 @@ class MeasureFold(FunnelsBehaviour):
             target = Target.model_validate(self.read("target")).pose()
         except Exception:  # noqa: BLE001 - not known yet (written later): measured in place
             return
-        self.backend.prefetch_reference(target, (p.garment, p.lift),
-                                        partial(_reference_job, target=target, garment=p.garment, lift=p.lift))
+        try:
+            self.backend.prefetch_reference(target, (p.garment, p.lift),
+                                            partial(_reference_job, target=target, garment=p.garment, lift=p.lift))
+        except Exception:  # noqa: BLE001 - a speed-up only: measured in place when it cannot start
+            return
 
     def on_update(self) -> Status:
         p: MeasureFoldParams = self.params  # type: ignore[assignment]

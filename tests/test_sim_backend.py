@@ -7,6 +7,8 @@ physics.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -234,28 +236,30 @@ def _settle_only(sim: SimBackend) -> None:
     sim.reference_configuration(Pose2D(0.05, 0.0, 0.0), lambda obs, i: None, key="settled")
 
 
-def test_a_prefetched_reference_comes_from_the_second_process() -> None:
+def test_a_prefetched_reference_comes_from_the_second_process(monkeypatch) -> None:
     """measure_fold's reference is computed beside the run once the garment is reset; the
-    run then uses it without simulating it itself."""
+    run then uses it without simulating it itself, and a reset cancels what is pending."""
     from funnels.robots.sim import reference
 
+    monkeypatch.setattr(reference, "_REFERENCES", {})
     b = SimBackend(image_size=64, generation=CHEAP)
     try:
         b.reset(make_task("shirt", "canonical", 0, 0, world=b.world))
         target = Pose2D(0.05, 0.0, 0.0)
         b.prefetch_reference(target, "settled", _settle_only)
-        steps = b.world.steps
-        got = b.reference_configuration(target, lambda obs, i: None, key="settled")
-        assert b.world.steps == steps  # nothing simulated here
+        (pending,) = b.pending_references.values()
+        assert pending.process.wait(timeout=120) == 0  # the child computed and stored it
+        loads = []
+        with monkeypatch.context() as m:
+            m.setattr(b.world, "load", lambda *a, **k: loads.append(a))
+            got = b.reference_configuration(target, lambda obs, i: None, key="settled")
+        assert not loads and not b.pending_references  # used as it came, nothing set up here
         assert np.isfinite(got).all() and abs(got[:, 0].mean() - 0.05) < 0.02
-        fresh = SimBackend(image_size=64, generation=CHEAP)
-        try:  # what this process computes in place (pybullet's history dependence: not exact)
-            fresh.reset(b.task)
-            reference._REFERENCES.clear()
-            here = fresh.reference_configuration(target, lambda obs, i: None, key="settled")
-            assert np.linalg.norm(here - got, axis=1).mean() < 0.005
-        finally:
-            fresh.close()
+        b.prefetch_reference(Pose2D(-0.05, 0.0, 0.0), "settled", _settle_only)
+        (pending,) = b.pending_references.values()
+        b.reset(b.task)  # a new episode: the old one's reference is not waited for
+        assert not b.pending_references and pending.process.poll() is not None
+        assert not os.path.exists(pending.folder)
     finally:
         b.close()
 

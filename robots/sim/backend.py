@@ -155,6 +155,7 @@ class SimBackend:
     def reset(self, task: Task | None = None) -> None:
         """Load ``task`` (exact stored positions), or generate one from the seed."""
         self._cancel_running()
+        self._cancel_prefetches()  # the last task's references are not needed any more
         if task is None:
             from .garments import seeds_for_split
 
@@ -178,8 +179,12 @@ class SimBackend:
         self._ee = self.kin.home_positions()
         self._clock = 0.0
         self._log_state()
-        for hook in self._reset_hooks:
-            hook()
+        for ref in list(self._reset_hooks):
+            hook = ref()
+            if hook is None:  # its tree is gone
+                self._reset_hooks.remove(ref)
+            else:
+                hook()
 
     def observe(self, image_size: int | None = None, camera: CameraModel | None = None) -> Observation:
         """Top-down RGB-D (``image_size`` px, default the backend's; or through another
@@ -277,10 +282,13 @@ class SimBackend:
 
     def close(self) -> None:
         self._cancel_running()
-        for pending in self.pending_references.values():  # not needed any more
+        self._cancel_prefetches()
+        self.world.close()
+
+    def _cancel_prefetches(self) -> None:
+        for pending in self.pending_references.values():
             pending.cancel()
         self.pending_references.clear()
-        self.world.close()
 
     def config_kwargs(self) -> dict[str, Any]:
         """The keyword arguments this backend was built with (a copy builds an equal one)."""
@@ -293,8 +301,12 @@ class SimBackend:
         prefetch(self, target, key, job)
 
     def on_reset(self, hook: Any) -> None:
-        """Call ``hook()`` after every reset (a skill that can start work once the task is known)."""
-        self._reset_hooks.append(hook)
+        """Call ``hook()`` after every reset (a skill that can start work once the task is
+        known). A bound method is held weakly: a tree that is gone stops being called."""
+        import weakref
+
+        ref = weakref.WeakMethod(hook) if hasattr(hook, "__self__") else (lambda: hook)
+        self._reset_hooks.append(ref)
 
     def attach_log(self, log: Any) -> None:
         """Log ``world/cloth`` and the arm joints each tick through ``log`` (or None)."""

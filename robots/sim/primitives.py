@@ -238,8 +238,10 @@ class SimMotion:
         return False
 
     def _released(self) -> bool:
-        """Every gripper event of the plan is done and nothing is held."""
-        return self._next_event >= len(self.plan.events) and not self.b.world.holding()
+        """The plan grasped cloth, every gripper event is done and nothing is held (an iron
+        stroke or a plan without grasps never counts: its blow-ups are its own)."""
+        return (bool(self.plan.events) and self.plan.tool != "iron"
+                and self._next_event >= len(self.plan.events) and not self.b.world.holding())
 
     def _handle(self, ev) -> None:
         w = self.b.world

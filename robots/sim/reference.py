@@ -9,6 +9,7 @@ keypoints) to completion, reads the vertices, and puts the world back as it was.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import pickle
 import shutil
@@ -99,8 +100,12 @@ def remember(backend: "SimBackend", target: Pose2D, key: Hashable, vertices: np.
 
 def _cache_key(backend: "SimBackend", target: Pose2D, key: Hashable) -> tuple:
     task = backend.task
+    # The goal (it depends on how the task was generated) and every setting that moves the
+    # cloth (substeps, faults, plans), so no other task's or config's fold is handed back.
+    settings = {k: v for k, v in backend.config_kwargs().items() if k != "seed"}
     return (task.category, task.instance_seed, task.vertex_budget, task.scene, round(target.x, 6),
-            round(target.y, 6), round(target.theta, 6), key, repr(backend.world.config))
+            round(target.y, 6), round(target.theta, 6), key, repr(backend.world.config),
+            hashlib.sha1(np.ascontiguousarray(task.goal_canonical).tobytes()).hexdigest(), repr(sorted(settings.items())))
 
 
 def _keep(cache_key: tuple, vertices: np.ndarray) -> None:
@@ -119,8 +124,12 @@ class Prefetch:
 
     def __init__(self, args: tuple) -> None:
         self.folder = tempfile.mkdtemp(prefix="funnels_reference_")
-        with open(os.path.join(self.folder, "job.pkl"), "wb") as f:
-            pickle.dump(args, f)
+        try:
+            with open(os.path.join(self.folder, "job.pkl"), "wb") as f:
+                pickle.dump(args, f)
+        except Exception:
+            shutil.rmtree(self.folder, ignore_errors=True)
+            raise
         # This process's import path, so the job unpickles there; its own session: Ctrl-C
         # is the run's to handle (closing the backend ends the child).
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
@@ -134,6 +143,9 @@ class Prefetch:
             if self.process.wait() == 0:
                 return np.load(os.path.join(self.folder, "reference.npy"))
             return None
+        except BaseException:  # Ctrl-C while waiting: the child must not outlive the run
+            self.process.kill()
+            raise
         finally:
             shutil.rmtree(self.folder, ignore_errors=True)
 
