@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from .backend import SimBackend
 
 StepFn = Callable[[Observation, int], "Action | None"]
-Job = Callable[["SimBackend"], np.ndarray]
+Job = Callable[["SimBackend"], object]  # leaves the reference in that backend's cache
 MAX_POLLS = 5000  # a motion is a few hundred polls; this only guards against a hang
 # Reference folds already computed in this process, by (garment instance, target, fold,
 # world): an evaluation measures several starts of one task against the same reference,
@@ -105,7 +105,8 @@ def _cache_key(backend: "SimBackend", target: Pose2D, key: Hashable) -> tuple:
     settings = {k: v for k, v in backend.config_kwargs().items() if k != "seed"}
     return (task.category, task.instance_seed, task.vertex_budget, task.scene, round(target.x, 6),
             round(target.y, 6), round(target.theta, 6), key, repr(backend.world.config),
-            hashlib.sha1(np.ascontiguousarray(task.goal_canonical).tobytes()).hexdigest(), repr(sorted(settings.items())))
+            hashlib.sha1(np.ascontiguousarray(task.goal_canonical).tobytes()).hexdigest(),
+            repr(sorted(settings.items())))
 
 
 def _keep(cache_key: tuple, vertices: np.ndarray) -> None:
