@@ -97,11 +97,6 @@ class MeasureFoldParams(BaseModel):
     result: str = Output("{fold}", description="{success, r_unf, r_ca, threshold}")
 
 
-def _reference_job(backend: Any, *, target: Pose2D, garment: str, lift: float) -> None:
-    """What a prefetching worker runs (module level, so it pickles)."""
-    reference_fold(backend, target, garment, lift)
-
-
 @register("measure_fold", params=MeasureFoldParams)
 class MeasureFold(FunnelsBehaviour):
     """Fold success: R_unf against the simulator's reference fold, under a threshold.
@@ -116,14 +111,11 @@ class MeasureFold(FunnelsBehaviour):
 
     def _prefetch(self) -> None:
         p: MeasureFoldParams = self.params  # type: ignore[assignment]
-        try:
+        try:  # the key is reference_fold's own cache key: (garment, lift)
             target = Target.model_validate(self.read("target")).pose()
-        except Exception:  # noqa: BLE001 - not known yet (written later): measured in place
-            return
-        try:
             self.backend.prefetch_reference(target, (p.garment, p.lift),
-                                            partial(_reference_job, target=target, garment=p.garment, lift=p.lift))
-        except Exception:  # noqa: BLE001 - a speed-up only: measured in place when it cannot start
+                                            partial(reference_fold, target=target, garment=p.garment, lift=p.lift))
+        except Exception:  # noqa: BLE001 - a speed-up only (target not known yet, no child): measured in place
             return
 
     def on_update(self) -> Status:
