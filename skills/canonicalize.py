@@ -51,6 +51,8 @@ class CanonicalizeParams(BaseModel):
     primitives: Literal["both", "fling", "pick_place"] = Field("both", description="primitives the policy may use")
     max_refusals: int = Field(3, ge=1, description="refused actions in a row before FAILURE")
     fling_on_retry: bool = Field(True, description="when re-run after a failure (retry), start with a fling")
+    refling_after: int | None = Field(1, ge=1, description="steps without a better IoU after which the next "
+                                      "action is a fling (corrections that stall or undo a fling's work); null: never")
     metrics: str = Output("{funnel}", description="written each step: iou, coverage, r_* (sim), steps")
 
     @field_validator("policy")
@@ -86,6 +88,7 @@ class CanonicalizeAlign(FunnelsBehaviour):
         self.action: Action | None = None
         self.goal_cache: dict[int, np.ndarray] = {}
         self.best_iou = 0.0
+        self.progress_step = 0  # the last step that beat the best IoU (or started a forced fling)
         self.history: list[dict[str, Any]] = []  # metrics before each step and after the last
 
     def on_update(self) -> Status:
@@ -115,7 +118,7 @@ class CanonicalizeAlign(FunnelsBehaviour):
             raise SkillError(f"not converged after {self.steps} steps (IoU {metrics['iou']:.3f}, "
                              f"best {self.best_iou:.3f})")
         try:
-            primitives = ("fling",) if self.fresh_fling and self.steps == 0 else self.primitives
+            primitives = ("fling",) if self.fling_next() else self.primitives
             self.action = self.policy.act(obs, self.target, primitives=primitives, refused=self.refused)
         except ValueError as exc:
             raise SkillError(f"the {self.policy.name} policy found no action: {exc}") from None
@@ -133,6 +136,8 @@ class CanonicalizeAlign(FunnelsBehaviour):
                 raise SkillError(str(exc)) from None
         mask = observed_mask(obs)
         metrics = measure(obs, self.target, goal=self.goal_cache[size], mask=mask)
+        if metrics["iou"] > self.best_iou + 0.01:
+            self.progress_step = max(self.progress_step, self.steps)
         self.best_iou = max(self.best_iou, metrics["iou"])
         metrics.update(steps=self.steps, best_iou=self.best_iou)
         if len(self.history) > self.steps:  # re-measured after a refused action
@@ -146,6 +151,20 @@ class CanonicalizeAlign(FunnelsBehaviour):
             if key in metrics:
                 self.log.scalar(f"metrics/{key}", float(metrics[key]))
         return metrics
+
+    def fling_next(self) -> bool:
+        """A retry starts with a fling; so does the step after ``refling_after`` steps that
+        did not beat the best IoU by 0.01 (the expert's corrections can stall at IoU 0.6-0.7,
+        or undo what a fling laid out, and a fresh fling from a spread garment recovers)."""
+        if "fling" not in self.primitives:
+            return False
+        if self.fresh_fling and self.steps == 0:
+            return True
+        after = self.params.refling_after  # type: ignore[attr-defined]
+        if after is None or self.steps - self.progress_step < after:
+            return False
+        self.progress_step = self.steps + 1  # the fling's own result gets ``after`` steps too
+        return True
 
     def converged(self, m: dict[str, Any]) -> bool:
         u = self.until

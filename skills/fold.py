@@ -9,18 +9,25 @@ has been canonicalized first.
 
 Each refuses with a clear FAILURE when a keypoint it needs is missing or the set is
 implausible (left and right swapped or crossing, degenerate widths), instead of flailing.
+
+Keypoints are detected once, on the flat garment; a fold moves the cloth under the next
+fold's picks (the sleeve fold drags the shoulders in). So each skill looks again just
+before it acts and moves every pick onto the cloth it sees now (``grasp_on_cloth``), as a
+gripper descending on the table would need.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from funnels.behaviours.behaviour import SkillError
 from funnels.behaviours.registry import Input, register
-from funnels.robots.base import DualPickPlace
+from funnels.robots.base import DualPickPlace, Observation
+from funnels.skills.measure import observed_mask
 from funnels.skills.motion import ActionSkill
 
 
@@ -28,6 +35,10 @@ class FoldParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     keypoints: dict[str, Any] = Input(description="from detect_keypoints: {'points': {name: [x, y, z]}, ...}")
     lift: float = Field(0.12, gt=0, le=0.5, description="lift height while carrying (m)")
+    look_again: bool = Field(True, description="observe before acting and move each pick onto the cloth seen now "
+                             "(false: act on the keypoints as detected)")
+    inset: float = Field(0.01, ge=0, le=0.05, description="picks land at least this far inside the cloth's outline (m)")
+    max_shift: float = Field(0.08, gt=0, le=0.3, description="the farthest a pick is moved onto the cloth seen now (m)")
 
 
 def points_of(keypoints: dict[str, Any], names: tuple[str, ...], who: str) -> dict[str, np.ndarray]:
@@ -141,6 +152,52 @@ def plan_fold_pants(keypoints: dict[str, Any], lift: float) -> DualPickPlace:
     )
 
 
+def grasp_on_cloth(action: DualPickPlace, obs: Observation, *, inset: float, max_shift: float,
+                   who: str) -> DualPickPlace:
+    """``action`` with each pick moved onto the cloth in ``obs``: to the nearest pixel at
+    least ``inset`` inside the cloth mask (a pick already there keeps its place), lifted to
+    the cloth's surface with the depth image. A pick that would move more than
+    ``max_shift`` is refused: the garment is not where its keypoints say."""
+    mask = observed_mask(obs)
+    metres_per_px = float(np.linalg.norm(obs.camera.pixel_to_table([[1.0, 0.0]]) - obs.camera.pixel_to_table([[0.0, 0.0]])))
+    radius = int(round(inset / metres_per_px))
+    if radius > 0:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        inner = cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
+        mask = inner if inner.any() else mask
+    if not mask.any():
+        raise SkillError(f"{who}: no cloth in view")
+    rows, cols = np.nonzero(mask)
+
+    def on_cloth(arm: str, pick: tuple[float, float, float]) -> tuple[float, float, float]:
+        u, v = obs.camera.table_to_pixel(np.array([pick]))[0]
+        d2 = (cols - u) ** 2 + (rows - v) ** 2
+        i = int(np.argmin(d2))
+        shift = float(np.sqrt(d2[i])) * metres_per_px
+        if shift > max_shift:
+            raise SkillError(f"{who}: the {arm} pick at {np.round(pick, 3).tolist()} is {shift * 100:.0f} cm from "
+                             f"the cloth now (max_shift {max_shift * 100:.0f} cm)")
+        point = obs.camera.pixel_to_table(np.array([[cols[i], rows[i]]], dtype=np.float64), obs.depth)[0]
+        return (float(point[0]), float(point[1]), float(point[2]))
+
+    return DualPickPlace(left=(on_cloth("left", action.left[0]), action.left[1]),
+                         right=(on_cloth("right", action.right[0]), action.right[1]), lift=action.lift)
+
+
+class FoldSkill(ActionSkill):
+    """A fold: plans from the keypoints, then puts each pick on the cloth seen now."""
+
+    def plan_from(self, keypoints: dict[str, Any], lift: float) -> DualPickPlace:
+        raise NotImplementedError
+
+    def plan(self) -> DualPickPlace:
+        p: FoldParams = self.params  # type: ignore[assignment]
+        action = self.plan_from(self.read("keypoints"), p.lift)
+        if not p.look_again:
+            return action
+        return grasp_on_cloth(action, self.backend.observe(), inset=p.inset, max_shift=p.max_shift, who=self.name)
+
+
 # The fold sequences per garment, as the reference fold (skills/episode.py) replays them.
 FOLD_SEQUENCES = {
     "shirt": (plan_fold_sleeves, plan_fold_half),
@@ -149,24 +206,21 @@ FOLD_SEQUENCES = {
 
 
 @register("fold_sleeves", params=FoldParams)
-class FoldSleeves(ActionSkill):
+class FoldSleeves(FoldSkill):
     """Fold both sleeves in: sleeve ends to the 1/4 and 3/4 points of the waist line."""
 
-    def plan(self) -> DualPickPlace:
-        return plan_fold_sleeves(self.read("keypoints"), self.params.lift)  # type: ignore[attr-defined]
+    plan_from = staticmethod(plan_fold_sleeves)
 
 
 @register("fold_half", params=FoldParams)
-class FoldHalf(ActionSkill):
+class FoldHalf(FoldSkill):
     """Fold the shirt in half: shoulders onto the waist corners."""
 
-    def plan(self) -> DualPickPlace:
-        return plan_fold_half(self.read("keypoints"), self.params.lift)  # type: ignore[attr-defined]
+    plan_from = staticmethod(plan_fold_half)
 
 
 @register("fold_pants", params=FoldParams)
-class FoldPants(ActionSkill):
+class FoldPants(FoldSkill):
     """Fold pants in half lengthwise: the left waist corner and leg end onto the right ones."""
 
-    def plan(self) -> DualPickPlace:
-        return plan_fold_pants(self.read("keypoints"), self.params.lift)  # type: ignore[attr-defined]
+    plan_from = staticmethod(plan_fold_pants)

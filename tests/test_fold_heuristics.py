@@ -26,7 +26,7 @@ def run(tmp_path: Path, node: str, keypoints: dict) -> tuple[runner.RunResult, N
     path.write_text(textwrap.dedent(f"""
         name: t
         root:
-          {node}: {{keypoints: "{{kp}}"}}
+          {node}: {{keypoints: "{{kp}}", look_again: false}}
     """))
     built = load_tree(path, overrides={"kp": {"points": keypoints}})
     backend = NullBackend()
@@ -107,3 +107,41 @@ def test_pants_fold_left_leg_onto_right(tmp_path: Path) -> None:
     (action,) = backend.actions
     assert action.left == (pytest.approx((-0.2, 0.3, 0.0)), pytest.approx((0.2, 0.3, 0.0)))
     assert action.right == (pytest.approx((-0.15, -0.35, 0.0)), pytest.approx((0.15, -0.35, 0.0)))
+
+
+def _observation_with_cloth(box: tuple[float, float, float, float], height: float = 0.02):
+    """A top-down observation (1 px = 5 mm, 200 px: the table's +-0.5 m) with a grey table
+    and one red rectangle of cloth ``height`` thick over ``box`` = (x0, y0, x1, y1) in metres."""
+    from funnels.robots.base import CameraModel, Observation
+
+    n, f, cam_z = 200, 400.0, 2.0  # f / cam_z = 200 px per metre
+    k = np.array([[f, 0, n / 2], [0, f, n / 2], [0, 0, 1]], dtype=np.float64)
+    pose = np.eye(4)
+    pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down, image rows towards -y
+    pose[2, 3] = cam_z
+    camera = CameraModel(k, pose, n, n)
+    rgb = np.full((n, n, 3), 128, np.uint8)
+    depth = np.full((n, n), cam_z, np.float32)
+    (c0, r1), (c1, r0) = np.round(camera.table_to_pixel(np.array([[box[0], box[1], 0], [box[2], box[3], 0]]))).astype(int)
+    rgb[r0:r1 + 1, c0:c1 + 1] = (200, 40, 30)
+    depth[r0:r1 + 1, c0:c1 + 1] = cam_z - height
+    return Observation(rgb=rgb, depth=depth, camera=camera, time=0.0, truth={"table_rgb": (128, 128, 128)})
+
+
+def test_picks_move_onto_the_cloth_seen_now_or_are_refused() -> None:
+    from funnels.behaviours.behaviour import SkillError
+    from funnels.skills.fold import grasp_on_cloth
+
+    obs = _observation_with_cloth((-0.2, -0.3, 0.2, 0.1))
+    # The left pick lies 5 cm off the cloth's edge (as a shoulder after the sleeve fold);
+    # the right one well inside it.
+    action = DualPickPlace(left=((-0.25, 0.0, 0.0), (-0.1, -0.2, 0.0)), right=((0.1, 0.0, 0.0), (0.1, -0.2, 0.0)), lift=0.1)
+    moved = grasp_on_cloth(action, obs, inset=0.01, max_shift=0.08, who="fold_half")
+    left_pick, right_pick = np.array(moved.left[0]), np.array(moved.right[0])
+    assert -0.195 <= left_pick[0] <= -0.185  # 1 cm inside the edge at x = -0.2
+    assert left_pick[1] == pytest.approx(0.0, abs=0.006)
+    assert left_pick[2] == pytest.approx(0.02, abs=1e-3)  # lifted to the cloth's top
+    assert right_pick[:2] == pytest.approx([0.1, 0.0], abs=0.003)
+    assert moved.left[1] == action.left[1] and moved.right[1] == action.right[1]  # places unchanged
+    with pytest.raises(SkillError, match=r"left pick .* 6 cm from the cloth now"):
+        grasp_on_cloth(action, obs, inset=0.01, max_shift=0.04, who="fold_half")
