@@ -12,7 +12,7 @@ import pytest
 from funnels.behaviours import runner
 from funnels.behaviours.loader import load_tree
 from funnels.behaviours.tick_log import NullLog
-from funnels.robots.base import NullBackend, PrivilegedStateMissing, Pose2D
+from funnels.robots.base import Fling, NullBackend, PrivilegedStateMissing, Pose2D
 from funnels.skills.policies.expert import ExpertPolicy
 
 
@@ -43,15 +43,24 @@ def test_canonicalize_align_improves_iou_on_an_easy_task(tmp_path: Path, easy_ta
     from funnels.robots.sim.backend import SimBackend
 
     backend = SimBackend()
+    started: list = []  # the actions that ran (a refused one is replaced by the next)
+    start_motion = backend.start
+    backend.start = lambda action: (started.append(action), start_motion(action))[1]
     try:
         result = runner.run(load_tree(path), backend, NullLog())
     finally:
         backend.close()
     funnel = py_trees.blackboard.Blackboard.storage["/funnel"]
     history = funnel["history"]
+    ious = [round(m["iou"], 3) for m in history]
     assert len(history) >= 2, result.reason
     start, best = history[0]["iou"], max(m["iou"] for m in history[1:])
-    assert best > start + 0.05, [round(m["iou"], 3) for m in history]
+    assert best > start + 0.05, ious
+    # refling_after 1: a step that did not beat the best IoU by 0.01 is followed by a fling.
+    assert len(started) == len(history) - 1, (started, ious)
+    for k in range(1, len(started)):
+        if history[k]["iou"] <= max(m["iou"] for m in history[:k]) + 0.01:
+            assert isinstance(started[k], Fling), (k, ious, [type(a).__name__ for a in started])
     for m in history:  # the paper's vertex metrics come with every step on the sim
         assert {"r_unf", "r_c", "r_a", "r_ca", "coverage"} <= set(m)
 
