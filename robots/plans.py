@@ -16,7 +16,6 @@ release line towards ``direction`` (measured in the sim).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np

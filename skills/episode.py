@@ -45,7 +45,7 @@ def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: f
     pybullet blows up on some four-layer folds (docs/sim.md); a blow-up says nothing about
     the fold, so the reference is redone with another lift.
     """
-    plans = FOLD_SEQUENCES[garment]
+    plans = [plan for _, plan in FOLD_SEQUENCES[garment]]
     errors = []
     # One cache key for the requested lift, retries included: the next call for the same
     # fold must find the reference this one settled on.

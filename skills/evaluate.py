@@ -173,8 +173,6 @@ FOLD_STARTS = ("crumpled", "fling", "funnel")
 """The paper's folding table rows: the heuristic on the task's crumpled start, after
 unfolding with flings only, and after the full funnel (canonicalize-align)."""
 
-FOLD_PLANS = {"shirt": ("fold_sleeves", "fold_half"), "pants": ("fold_pants",)}
-
 RESET_TREE = """
 name: eval_reset
 root:
@@ -234,16 +232,17 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     import py_trees
 
     from funnels.robots.sim.tasks import load_tasks
+    from funnels.skills.fold import FOLD_SEQUENCES
 
     backend = backend or {}
     task = load_tasks(tasks)[index]
     category = task.category  # the fold follows the garment in the file
-    if category not in FOLD_PLANS:
-        raise ValueError(f"no fold heuristic for category {category!r} (known: {', '.join(FOLD_PLANS)})")
+    if category not in FOLD_SEQUENCES:
+        raise ValueError(f"no fold heuristic for category {category!r} (known: {', '.join(FOLD_SEQUENCES)})")
     if start not in FOLD_STARTS:
         raise ValueError(f"unknown fold start {start!r} (known: {', '.join(FOLD_STARTS)})")
     target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
-    folds = "\n".join(f'    - {name}: {{keypoints: "{{keypoints}}"}}' for name in FOLD_PLANS[category])
+    folds = "\n".join(f'    - {name}: {{keypoints: "{{keypoints}}"}}' for name, _ in FOLD_SEQUENCES[category])
     until = json.dumps({"iou": stop_iou}) if stop_iou is not None else "{iou: null}"
     texts = {
         "reset": RESET_TREE.format(tasks=tasks, index=index),

@@ -198,10 +198,11 @@ class FoldSkill(ActionSkill):
         return grasp_on_cloth(action, self.backend.observe(), inset=p.inset, max_shift=p.max_shift, who=self.name)
 
 
-# The fold sequences per garment, as the reference fold (skills/episode.py) replays them.
+# The fold sequences per garment: the tree nodes in order (what `funnels eval fold` runs)
+# and their planners (what the reference fold replays on the canonical garment).
 FOLD_SEQUENCES = {
-    "shirt": (plan_fold_sleeves, plan_fold_half),
-    "pants": (plan_fold_pants,),
+    "shirt": (("fold_sleeves", plan_fold_sleeves), ("fold_half", plan_fold_half)),
+    "pants": (("fold_pants", plan_fold_pants),),
 }
 
 

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import py_trees
 import pytest
-from py_trees.common import Status
 
 from funnels.behaviours import runner
 from funnels.behaviours.cli import main

@@ -81,7 +81,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from funnels.perception.goal import canonical_from_goal, goal_vertices
 from funnels.perception.metrics import iou
 from funnels.perception.reward import DELTA_REWARD_SCALE, PAPER_TAU, Rewards, delta_rewards, rewards
-from funnels.perception.views import ViewStack, rc_to_uv, uv_to_rc
+from funnels.perception.views import ViewStack, uv_to_rc
 from funnels.robots.base import Action, Fling, MotionStatus, Observation, PickPlace, Pose2D, require_truth
 from funnels.skills.policies.replay import Batch, ReplayBuffer, Transition
 from funnels.skills.policies.value_maps import (
