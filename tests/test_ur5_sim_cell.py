@@ -42,7 +42,17 @@ def test_pick_place_through_the_ur5_backend_moves_the_simulated_cloth(tmp_path: 
         pick = obs.truth["vertices"][i]
         place = (float(pick[0]) - 0.1, float(pick[1]) + 0.1, 0.0)
         m = cell.start(PickPlace(pick=tuple(float(c) for c in pick), place=place, lift=0.1))
+        while not m._released():
+            assert m.poll() is MotionStatus.RUNNING, m.reason
+        # A blow-up once the cloth is let go (as stacked fold layers do) is undone, and the
+        # motion ends as it would have, like the sim backend's own motions.
+        bad = sim.world.vertices()
+        bad[5] += (0.0, 0.0, 3.0)
+        sim.world.set_vertices(bad)
+        sim.monitor.settled = False
         assert run(m) is MotionStatus.SUCCESS, m.reason
+        assert len(m.recovered) == 1 and "blew up" in m.recovered[0]
+        assert np.all(sim.world.vertices()[:, 2] < 0.5)
         moved = cell.observe().truth["vertices"][i]
         assert np.linalg.norm(moved[:2] - np.array(place[:2])) < 0.03
         assert cell.drivers["left"].commands or cell.drivers["right"].commands  # it went through the drivers

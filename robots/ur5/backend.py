@@ -421,6 +421,18 @@ class UR5Motion:
             self.status, self.reason = MotionStatus.FAILURE, "cancelled"
             self.b._motion_done(self)
 
+    def closes_ahead(self) -> bool:
+        """Whether a gripper close is still to be sent (the simulated cell forgives a cloth
+        blow-up only once the last grasp has been let go)."""
+        for k, step in enumerate(self.steps[self._i:]):
+            sent = k == 0 and self._started
+            if isinstance(step, GripperStep) and not sent and any(step.commands.values()):
+                return True
+            if isinstance(step, MoveStep) and any(close and (arm, idx, close) not in self._fired
+                                                  for arm, evs in step.events.items() for idx, close in evs):
+                return True
+        return False
+
     def _fail(self, reason: str) -> MotionStatus:
         self.b.stop_all()
         self.status, self.reason = MotionStatus.FAILURE, f"{self.description}: {reason}; both arms stopped"

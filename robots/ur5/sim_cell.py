@@ -80,14 +80,20 @@ class _CellMotion:
         self.cell, self.inner, self.substeps = cell, inner, substeps
         self.status = MotionStatus.RUNNING
         self.reason = ""
+        self.recovered: list[str] = []
         self._settle = 0.0
+        self._grasps_before = cell.grasps
 
     def poll(self) -> MotionStatus:
         if self.status is not MotionStatus.RUNNING:
             return self.status
         cell = self.cell
         fault = cell.step_cell(cell.tick_time, self.substeps)
-        if fault:
+        if fault and self._released() and len(self.recovered) < cell.sim.fault_limits.recoveries_after_release:
+            # As the sim backend's motions: a blow-up once the cloth is let go is the stacked
+            # layers, not the action; the cell already restored the last good state.
+            self.recovered.append(f"{fault} at t={cell.time():.2f} s (after the release)")
+        elif fault:
             self.inner.cancel()
             cell.stop_all()
             return self._end(MotionStatus.FAILURE, f"{fault}; restored the last good state")
@@ -101,6 +107,12 @@ class _CellMotion:
         if cell.sim.monitor.settled or self._settle >= cell.sim.settle.max_time:
             return self._end(MotionStatus.SUCCESS, "")
         return MotionStatus.RUNNING
+
+    def _released(self) -> bool:
+        """This motion grasped cloth, every grasp is let go and no gripper closes again."""
+        cell = self.cell
+        return (cell.grasps > self._grasps_before and not any(cell._grips.values())
+                and not getattr(self.inner, "closes_ahead", lambda: True)())
 
     def _end(self, status: MotionStatus, reason: str) -> MotionStatus:
         self.status, self.reason = status, reason
@@ -141,6 +153,7 @@ class SimulatedCellBackend(UR5Backend):
         self.tick_time = tick_time
         self._t = 0.0
         self._grips = {a: False for a in ARMS}
+        self.grasps = 0  # gripper closes seen, so a motion knows whether it grasped
         try:
             cfg = _as_config(config, config_path)  # as UR5Backend reads it (paths next to the file)
             wrong = [a for a in ARMS if getattr(cfg.arms, a).driver.type != "sim"]
@@ -185,6 +198,7 @@ class SimulatedCellBackend(UR5Backend):
                 if closed and not self._grips[arm]:
                     world.grasp(arm, tcp, radius=sim.grasp_radius, fallback=sim.grasp_fallback)
                     sim.monitor.settled = False
+                    self.grasps += 1
                 elif not closed and self._grips[arm]:
                     world.release(arm)
                 self._grips[arm] = closed
