@@ -38,7 +38,7 @@ class FoldParams(BaseModel):
     look_again: bool = Field(True, description="observe before acting and move each pick onto the cloth seen now "
                              "(false: act on the keypoints as detected)")
     inset: float = Field(0.01, ge=0, le=0.05, description="picks land at least this far inside the cloth's outline (m)")
-    max_shift: float = Field(0.08, gt=0, le=0.3, description="the farthest a pick is moved onto the cloth seen now (m)")
+    max_shift: float = Field(0.12, gt=0, le=0.3, description="the farthest a pick is moved onto the cloth seen now (m)")
 
 
 def points_of(keypoints: dict[str, Any], names: tuple[str, ...], who: str) -> dict[str, np.ndarray]:

@@ -187,7 +187,11 @@ def test_blow_up_after_the_release_is_undone_and_the_motion_goes_on(backend: Sim
     held, the last good state comes back and the motion ends as it would have."""
     kept = backend.fault_limits.recoveries_after_release
     try:
-        for recoveries, expected in ((1, MotionStatus.SUCCESS), (0, MotionStatus.FAILURE)):
+        # A vertex thrown 3 m up is a blow-up; the whole cloth pushed 2 m sideways is cloth
+        # off the table, which no recovery forgives (the fold may have dragged it off).
+        for recoveries, throw, expected in ((1, (0.0, 0.0, 3.0), MotionStatus.SUCCESS),
+                                            (0, (0.0, 0.0, 3.0), MotionStatus.FAILURE),
+                                            (1, (2.0, 0.0, 0.0), MotionStatus.FAILURE)):
             backend.fault_limits.recoveries_after_release = recoveries
             backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
             kp = backend.observe().truth["keypoints"]
@@ -195,16 +199,16 @@ def test_blow_up_after_the_release_is_undone_and_the_motion_goes_on(backend: Sim
             while m.plan.phase_at(m.t) != "retreat":
                 assert m.poll() is MotionStatus.RUNNING, m.reason
             bad = backend.world.vertices()
-            bad[5] += (0.0, 0.0, 3.0)
+            bad[5 if throw[2] else slice(None)] += throw
             backend.world.set_vertices(bad)
             backend.monitor.settled = False  # the cloth is still moving after the release
             assert run(m) is expected, m.reason
-            assert np.all(backend.world.vertices()[:, 2] < 0.5)  # the thrown vertex is back
+            assert np.all(np.abs(backend.world.vertices()) < 1.0)  # the thrown vertex is back
             if expected is MotionStatus.SUCCESS:
                 assert len(backend.last_motion_info["recovered"]) == 1
                 assert "retreat" in backend.last_motion_info["recovered"][0]
             else:
-                assert "blew up" in m.reason
+                assert ("blew up" if throw[2] else "left the table") in m.reason, m.reason
     finally:
         backend.fault_limits.recoveries_after_release = kept
 

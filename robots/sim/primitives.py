@@ -47,7 +47,9 @@ class FaultLimits:
         recoveries_after_release: a blow-up once both grippers have let go is the
             stacked layers' self-collision, not the action (folds blew up in their
             retreat, measured): the last good state is restored and the motion goes on,
-            this many times at most; before the release a blow-up fails the motion.
+            this many times at most; before the release a blow-up fails the motion. Cloth
+            that leaves the table always fails it (a fold that dragged the shirt off the
+            table, restored to a state already sliding off, was measured as a fold).
     """
 
     max_speed: float = 15.0
@@ -86,6 +88,7 @@ class ClothMonitor:
         self._newer_good: np.ndarray | None = None
         self._since_good = 0
         self._fast = 0
+        self.blew_up = False  # the last fault was a numerical blow-up (not cloth off the table)
 
     def reset(self, positions: np.ndarray, settled: bool = True) -> None:
         self.prev = positions.copy()
@@ -100,6 +103,7 @@ class ClothMonitor:
         """Update with the new positions; returns a fault description or ""."""
         b = self.b
         dt = b.world.config.time_step
+        self.blew_up = True
         if not np.all(np.isfinite(v)):
             return "the cloth blew up (non-finite vertex positions)"
         speed = np.linalg.norm(v - self.prev, axis=1) / dt if self.prev is not None else np.zeros(len(v))
@@ -115,6 +119,7 @@ class ClothMonitor:
             return f"the cloth blew up (an edge stretched {stretch:.1f}x, limit {lim.max_stretch})"
         hx, hy = b.world.config.table_half
         out = (np.abs(v[:, 0]) > hx + lim.off_table) | (np.abs(v[:, 1]) > hy + lim.off_table) | (v[:, 2] < lim.min_z)
+        self.blew_up = False
         if out.any():
             return f"the cloth left the table ({int(out.sum())} vertices off it)"
         alpha = min(1.0, dt / max(b.settle.window, dt))
@@ -222,7 +227,8 @@ class SimMotion:
             w.step(self.substeps)
             self.physics_steps += 1
             fault = b.monitor.after_step(w.vertices())
-            if fault and self._released() and len(self.recovered) < b.fault_limits.recoveries_after_release:
+            if (fault and b.monitor.blew_up and self._released()
+                    and len(self.recovered) < b.fault_limits.recoveries_after_release):
                 self.recovered.append(f"{fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)})")
                 b._restore_last_good()
             elif fault:

@@ -89,7 +89,8 @@ class _CellMotion:
             return self.status
         cell = self.cell
         fault = cell.step_cell(cell.tick_time, self.substeps)
-        if fault and self._released() and len(self.recovered) < cell.sim.fault_limits.recoveries_after_release:
+        if (fault and cell.sim.monitor.blew_up and self._released()
+                and len(self.recovered) < cell.sim.fault_limits.recoveries_after_release):
             # As the sim backend's motions: a blow-up once the cloth is let go is the stacked
             # layers, not the action; the cell already restored the last good state.
             self.recovered.append(f"{fault} at t={cell.time():.2f} s (after the release)")
