@@ -144,6 +144,12 @@ class CameraModel:
         t = -origin[2] / rays_table[:, 2]
         return origin + rays_table * t[:, None]
 
+    def metres_per_pixel(self) -> float:
+        """Table distance between two neighbouring pixels at the image centre."""
+        c = np.array([[self.width / 2, self.height / 2], [self.width / 2 + 1, self.height / 2]])
+        a, b = self.pixel_to_table(c)
+        return float(np.linalg.norm(a[:2] - b[:2]))
+
     def table_to_pixel(self, points: np.ndarray) -> np.ndarray:
         """Project table points (N, 3) to pixels (N, 2) as (col, row), floats."""
         points = np.atleast_2d(np.asarray(points, dtype=np.float64))

@@ -26,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from funnels.behaviours.behaviour import SkillError
 from funnels.behaviours.registry import Input, register
+from funnels.perception.keypoint_model import snap_to_mask
 from funnels.robots.base import DualPickPlace, Observation
 from funnels.skills.measure import observed_mask
 from funnels.skills.motion import ActionSkill
@@ -159,7 +160,7 @@ def grasp_on_cloth(action: DualPickPlace, obs: Observation, *, inset: float, max
     the cloth's surface with the depth image. A pick that would move more than
     ``max_shift`` is refused: the garment is not where its keypoints say."""
     mask = observed_mask(obs)
-    metres_per_px = float(np.linalg.norm(obs.camera.pixel_to_table([[1.0, 0.0]]) - obs.camera.pixel_to_table([[0.0, 0.0]])))
+    metres_per_px = obs.camera.metres_per_pixel()
     radius = int(round(inset / metres_per_px))
     if radius > 0:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
@@ -167,17 +168,14 @@ def grasp_on_cloth(action: DualPickPlace, obs: Observation, *, inset: float, max
         mask = inner if inner.any() else mask
     if not mask.any():
         raise SkillError(f"{who}: no cloth in view")
-    rows, cols = np.nonzero(mask)
 
     def on_cloth(arm: str, pick: tuple[float, float, float]) -> tuple[float, float, float]:
-        u, v = obs.camera.table_to_pixel(np.array([pick]))[0]
-        d2 = (cols - u) ** 2 + (rows - v) ** 2
-        i = int(np.argmin(d2))
-        shift = float(np.sqrt(d2[i])) * metres_per_px
+        snapped, moved = snap_to_mask(obs.camera.table_to_pixel(np.array([pick])), mask)
+        shift = float(moved[0]) * metres_per_px
         if shift > max_shift:
             raise SkillError(f"{who}: the {arm} pick at {np.round(pick, 3).tolist()} is {shift * 100:.0f} cm from "
                              f"the cloth now (max_shift {max_shift * 100:.0f} cm)")
-        point = obs.camera.pixel_to_table(np.array([[cols[i], rows[i]]], dtype=np.float64), obs.depth)[0]
+        point = obs.camera.pixel_to_table(snapped, obs.depth)[0]
         return (float(point[0]), float(point[1]), float(point[2]))
 
     return DualPickPlace(left=(on_cloth("left", action.left[0]), action.left[1]),

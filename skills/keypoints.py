@@ -131,7 +131,7 @@ def detect_keypoints(
     mask = cloth_mask(obs.rgb, table_color=truth.get("table_rgb"))
     if not mask.any():
         raise KeypointError("no cloth in view")
-    m_per_px = _metres_per_pixel(obs.camera)
+    m_per_px = obs.camera.metres_per_pixel()
     template = template or GarmentTemplate(category)
     if detector == "truth":
         points = np.array([np.asarray(kp[n], dtype=np.float64) for n in names])
@@ -261,13 +261,6 @@ def _flipped(names: tuple[str, ...], points: np.ndarray, template: GarmentTempla
     except KeypointError as exc:
         return "swapped" in str(exc)
     return False
-
-
-def _metres_per_pixel(camera: CameraModel) -> float:
-    """Table distance between two neighbouring pixels at the image centre."""
-    c = np.array([[camera.width / 2, camera.height / 2], [camera.width / 2 + 1, camera.height / 2]])
-    a, b = camera.pixel_to_table(c)
-    return float(np.linalg.norm(a[:2] - b[:2]))
 
 
 def _cloth_height(obs: Observation, mask: np.ndarray) -> float:
