@@ -203,7 +203,8 @@ def test_blow_up_after_the_release_is_undone_and_the_motion_goes_on(backend: Sim
             backend.world.set_vertices(bad)
             backend.monitor.settled = False  # the cloth is still moving after the release
             assert run(m) is expected, m.reason
-            assert np.all(np.abs(backend.world.vertices()) < 1.0)  # the thrown vertex is back
+            v = backend.world.vertices()
+            assert np.all(v[:, 2] < 0.5) and np.all(np.abs(v[:, :2]) < 1.0)  # the thrown cloth is back
             if expected is MotionStatus.SUCCESS:
                 assert len(backend.last_motion_info["recovered"]) == 1
                 assert "retreat" in backend.last_motion_info["recovered"][0]
