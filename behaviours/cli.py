@@ -116,6 +116,9 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--policy", default="expert", help="unfolding policy: expert, or value_maps:CHECKPOINT")
     f.add_argument("--steps", type=int, default=10, help="funnel actions at most (paper: 10)")
     f.add_argument("--fling-steps", type=int, default=3, help="flings at most for the fling row")
+    f.add_argument("--funnel-attempts", type=int, default=3,
+                   help="funnel row: funnels (each after the first from a fresh fling) until the keypoints are found, "
+                        "as trees/subtrees/funnel_keypoints.yaml")
     f.add_argument("--detector", default="template", choices=["template", "learned", "truth"],
                    help="keypoint detector the folds use")
     f.add_argument("--n", type=int, help="only the first N tasks")
@@ -338,7 +341,8 @@ def cmd_eval_fold(args: argparse.Namespace) -> int:
     start = time.monotonic()
     results = evaluate.evaluate_fold(str(args.tasks), n=args.n, workers=args.workers, ray_address=args.ray_address,
                                      starts=starts, policy=policy_spec(args.policy), steps=args.steps,
-                                     fling_steps=args.fling_steps, detector=args.detector, out=out,
+                                     fling_steps=args.fling_steps, funnel_attempts=args.funnel_attempts,
+                                     detector=args.detector, out=out,
                                      images=str((out / "images").resolve()) if args.images else None,
                                      references=str((out / "references").resolve()))
     print(evaluate.format_fold_table(evaluate.summarise_fold(results)))

@@ -50,7 +50,8 @@ class CanonicalizeParams(BaseModel):
     policy: str | dict[str, Any] = Field("expert", description="'expert' or {value_maps: {checkpoint: FILE}}")
     primitives: Literal["both", "fling", "pick_place"] = Field("both", description="primitives the policy may use")
     max_refusals: int = Field(3, ge=1, description="refused actions in a row before FAILURE")
-    fling_on_retry: bool = Field(True, description="when re-run after a failure (retry), start with a fling")
+    fling_on_retry: bool = Field(True, description="when re-run after a failure (retry), start with a fling, "
+                                 "even if the garment already meets 'until'")
     refling_after: int | None = Field(1, ge=1, description="steps without a better IoU after which the next "
                                       "action is a fling (corrections that stall or undo a fling's work); null: never")
     metrics: str = Output("{funnel}", description="written each step: iou, coverage, r_* (sim), steps")
@@ -111,7 +112,9 @@ class CanonicalizeAlign(FunnelsBehaviour):
     def step(self) -> Status:
         obs = self.backend.observe()
         metrics = self.measure(obs)
-        if self.converged(metrics):
+        # A retry after a later node failed (keypoints not found on a converged garment)
+        # must change the garment: its fresh fling comes before the convergence test.
+        if self.converged(metrics) and not (self.fresh_fling and self.steps == 0):
             self.feedback_message = f"converged after {self.steps} steps (IoU {metrics['iou']:.3f})"
             return Status.SUCCESS
         if self.steps >= self.max_steps:

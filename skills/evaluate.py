@@ -179,13 +179,35 @@ root:
   reset_garment: {{tasks: "{tasks}", index: {index}}}
 """
 
+FUNNEL_KEYPOINTS_TREE = """
+name: eval_funnel_keypoints
+blackboard: {{target: {target}}}
+root:
+  sequence:
+    - reset_garment: {{tasks: "{tasks}", index: {index}}}
+    - retry:
+        attempts: {attempts}
+        child:
+          sequence:
+            - canonicalize_align:
+                target: "{{target}}"
+                until: {until}
+                max_steps: {steps}
+                policy: {policy}
+                metrics: "{{funnel}}"
+            - detect_keypoints: {{detector: {detector}, keypoints: "{{keypoints}}"}}
+"""
+"""The funnel row: trees/subtrees/funnel_keypoints.yaml (what fold_shirt.yaml runs) with
+the evaluation's policy, steps and detector."""
+
 FOLD_TREE = """
 name: eval_fold
 root:
   sequence:
-    - detect_keypoints: {{detector: {detector}, keypoints: "{{keypoints}}"}}
+{detect}
 {folds}
 """
+DETECT = '    - detect_keypoints: {{detector: {detector}, keypoints: "{{keypoints}}"}}'
 
 MEASURE_TREE = """
 name: eval_measure
@@ -211,12 +233,16 @@ class FoldResult:
 
 def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "expert", steps: int = 10,
                      stop_iou: float | None = 0.75, fling_steps: int = 3, detector: str = "template",
+                     funnel_attempts: int = 3,
                      backend: dict[str, Any] | None = None, target: dict[str, float] | None = None,
                      images: str | None = None, references: str | None = None) -> FoldResult:
     """Task ``index`` unfolded as ``start`` says, folded and measured, in this process.
     ``images``: a folder for the camera images before and after the fold. ``references``:
     a folder where the task's reference fold is kept, so the rows of one task (in other
-    worker processes) compute it once.
+    worker processes) compute it once. The funnel row runs what fold_shirt.yaml does:
+    up to ``funnel_attempts`` funnels (each after the first starting with a fling) until
+    the keypoints are found; the other rows detect keypoints wherever their start left
+    the garment.
 
     The reference fold is computed first, on the fresh backend: pybullet's results depend
     on what ran before in the process, so a reference made after the row's own actions
@@ -244,14 +270,17 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
     folds = "\n".join(f'    - {name}: {{keypoints: "{{keypoints}}"}}' for name, _ in FOLD_SEQUENCES[category])
     until = json.dumps({"iou": stop_iou}) if stop_iou is not None else "{iou: null}"
+    funnel_row = start == "funnel"
     texts = {
         "reset": RESET_TREE.format(tasks=tasks, index=index),
-        "unfold": FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until,
-                                     steps=fling_steps if start == "fling" else steps, policy=json.dumps(policy),
-                                     primitives="fling" if start == "fling" else "both"),
-        "fold": FOLD_TREE.format(detector=detector, folds=folds),
+        "unfold": FUNNEL_KEYPOINTS_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until,
+                                               steps=steps, policy=json.dumps(policy), detector=detector,
+                                               attempts=funnel_attempts) if funnel_row else
+        FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until, steps=fling_steps,
+                           policy=json.dumps(policy), primitives="fling"),
         "measure": MEASURE_TREE.format(target=json.dumps(target), category=category),
     }
+    fold_text = FOLD_TREE.format(detect="" if funnel_row else DETECT.format(detector=detector), folds=folds)
     pose = Target.model_validate(target).pose()
     t0 = time.monotonic()
     result = FoldResult(index, start)
@@ -276,15 +305,23 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         if images:  # the reference fold, as the camera would see it (the row resets the garment)
             sim.world.set_vertices(reference)
             _save_image(Path(images) / f"{index:03d}_reference.png", sim.observe().rgb)
-        _ran(runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(), max_ticks=200_000))
-        if start != "crumpled":
-            funnel = py_trees.blackboard.Blackboard.storage.get("/funnel") or {}
-            result.steps = max(len(funnel.get("history", [])) - 1, 0)
+        started = sim.start
+        sim.start = lambda action: (setattr(result, "steps", result.steps + 1), started(action))[1]
+        unfolded = _ran(runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(),
+                                   max_ticks=200_000))
+        sim.start = started
         before = sim.observe()
         result.iou = measure(before, pose)["iou"]
-        folded = _ran(runner.run(trees["fold"], sim, NullLog(), max_ticks=200_000))
-        if folded.status != "SUCCESS":
-            result.fold_error = folded.reason
+        if funnel_row and unfolded.status != "SUCCESS":
+            result.fold_error = unfolded.reason  # no keypoints after every attempt: the tree stops here
+        else:
+            keypoints = py_trees.blackboard.Blackboard.storage.get("/keypoints") if funnel_row else None
+            with tempfile.TemporaryDirectory() as tmp:
+                (Path(tmp) / "fold.yaml").write_text(fold_text)
+                fold_tree = load_tree(Path(tmp) / "fold.yaml", overrides={"keypoints": keypoints} if funnel_row else None)
+            folded = _ran(runner.run(fold_tree, sim, NullLog(), max_ticks=200_000))
+            if folded.status != "SUCCESS":
+                result.fold_error = folded.reason
         measured = _ran(runner.run(trees["measure"], sim, NullLog(), max_ticks=1000))
         if measured.status != "SUCCESS":
             raise RuntimeError(measured.reason)

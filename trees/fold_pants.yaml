@@ -12,9 +12,8 @@ root:
     children:
       - reset_garment: {}
       - subtree:
-          file: subtrees/funnel.yaml
-          args: {target: "{target}", metrics: "{funnel}"}
-      - detect_keypoints: {detector: template, keypoints: "{keypoints}"}
+          file: subtrees/funnel_keypoints.yaml
+          args: {target: "{target}", metrics: "{funnel}", keypoints: "{keypoints}"}
       - fold_pants: {keypoints: "{keypoints}"}
       - measure_fold: {target: "{target}", garment: pants, result: "{fold}"}
       - condition: {name: fold_succeeded, expr: "fold.success"}

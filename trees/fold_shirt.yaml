@@ -2,7 +2,8 @@
 name: fold_shirt
 description: >
   Take a crumpled shirt, funnel it to its canonical shape at the table centre, find its
-  keypoints, fold the sleeves in and the shirt in half, and measure the fold.
+  keypoints (funnelling again if they are not found), fold the sleeves in and the shirt in
+  half, and measure the fold.
 blackboard:
   target: {x: 0.0, y: 0.0, theta: 0.0}
 report: [fold.success, fold.r_unf, funnel.iou, funnel.coverage, funnel.steps]
@@ -12,9 +13,8 @@ root:
     children:
       - reset_garment: {}
       - subtree:
-          file: subtrees/funnel.yaml
-          args: {target: "{target}", metrics: "{funnel}"}
-      - detect_keypoints: {detector: template, keypoints: "{keypoints}"}
+          file: subtrees/funnel_keypoints.yaml
+          args: {target: "{target}", metrics: "{funnel}", keypoints: "{keypoints}"}
       - fold_sleeves: {keypoints: "{keypoints}"}
       - fold_half: {keypoints: "{keypoints}"}
       - measure_fold: {target: "{target}", garment: shirt, result: "{fold}"}
