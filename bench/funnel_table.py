@@ -6,6 +6,7 @@ generated once per (category, kind) into --tasks-dir and reused. Slow: each acti
 5-15 s of wall time here, so the defaults (20 tasks per row) take hours on 2 cores.
 
     python bench/funnel_table.py [--n 20] [--steps 10] [--workers 2] [--policy expert]
+        [--kinds hard,easy] [--categories shirt,pants,...; "" for none] [--skip-ablation]
 """
 
 from __future__ import annotations
@@ -37,14 +38,17 @@ def main() -> None:
     parser.add_argument("--tasks-dir", type=Path, default=Path("runs/bench_tasks"))
     parser.add_argument("--categories", default="shirt,pants,skirt,dress,jumpsuit")
     parser.add_argument("--skip-ablation", action="store_true")
+    parser.add_argument("--kinds", default="hard,easy", help="task kinds of the primitive ablation")
     args = parser.parse_args()
     args.tasks_dir.mkdir(parents=True, exist_ok=True)
 
     rows: list[tuple[str, dict]] = []
     start = time.monotonic()
-    runs = [] if args.skip_ablation else [("shirt", kind, prim) for kind in ("hard", "easy")
+    kinds = [k for k in args.kinds.split(",") if k]
+    runs = [] if args.skip_ablation else [("shirt", kind, prim) for kind in kinds
                                           for prim in ("fling", "pick_place", "both")]
-    runs += [(c, "hard", "both") for c in args.categories.split(",") if c != "shirt" or args.skip_ablation]
+    shirt_hard_done = not args.skip_ablation and "hard" in kinds
+    runs += [(c, "hard", "both") for c in args.categories.split(",") if c and (c != "shirt" or not shirt_hard_done)]
     for category, kind, primitives in runs:
         tasks = task_file(args.tasks_dir, category, kind, args.n, args.seed)
         results = evaluate.evaluate_funnel(tasks, workers=args.workers, policy=args.policy, primitives=primitives,

@@ -64,6 +64,43 @@ def test_canonicalize_align_improves_iou_on_an_easy_task(tmp_path: Path, easy_ta
         assert {"r_unf", "r_c", "r_a", "r_ca", "coverage"} <= set(m)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("fling_on_retry", [True, False])
+def test_a_retry_after_a_later_failure_flings_even_when_converged(tmp_path: Path, easy_task_file: str,
+                                                                    fling_on_retry: bool) -> None:
+    """trees/subtrees/funnel_keypoints.yaml retries the funnel when the keypoints are not
+    found on a garment that met ``until``: the retry must change the garment (a fling),
+    not report the same converged state again."""
+    path = tree(tmp_path, f"""
+        name: refunnel
+        root:
+          sequence:
+            - reset_garment: {{tasks: "{easy_task_file}", index: 0}}
+            - retry:
+                attempts: 2
+                child:
+                  sequence:
+                    - canonicalize_align: {{until: {{iou: 0.0}}, max_steps: 2, metrics: "{{funnel}}",
+                                            fling_on_retry: {str(fling_on_retry).lower()}}}
+                    - condition: {{name: acted, expr: "funnel.steps >= 1"}}
+    """)
+    from funnels.robots.sim.backend import SimBackend
+
+    backend = SimBackend()
+    started: list = []
+    start_motion = backend.start
+    backend.start = lambda action: (started.append(action), start_motion(action))[1]
+    try:
+        result = runner.run(load_tree(path), backend, NullLog())
+    finally:
+        backend.close()
+    if fling_on_retry:
+        assert result.status == "SUCCESS", result.reason
+        assert [type(a).__name__ for a in started] == ["Fling"]
+    else:  # converged at once both times: nothing moved, the condition failed twice
+        assert result.status == "FAILURE" and started == []
+
+
 def test_without_a_goal_the_skill_fails_with_the_reason(tmp_path: Path) -> None:
     path = tree(tmp_path, """
         name: t

@@ -276,10 +276,14 @@ def test_monitor_flags_non_finite_and_off_table(backend: SimBackend) -> None:
     mon.reset(v)
     bad = v.copy()
     bad[0, 0] = np.nan
-    assert "non-finite" in mon.after_step(bad)
+    fault = mon.after_step(bad)
+    assert "non-finite" in str(fault) and fault.blew_up  # forgivable after a release
     fallen = v - (0.0, 0.0, 0.2)
     mon.reset(fallen)  # already down there: no speed, only the position is wrong
-    assert "left the table" in mon.after_step(fallen)
+    fault = mon.after_step(fallen)
+    assert "left the table" in str(fault) and not fault.blew_up  # never forgiven
+    mon.reset(v)
+    assert mon.after_step(v) is None
 
 
 class _Log:

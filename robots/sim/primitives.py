@@ -76,6 +76,17 @@ class SettleConfig:
     max_time: float = 1.0
 
 
+@dataclass(frozen=True)
+class ClothFault:
+    """What was wrong with the cloth after a physics step."""
+
+    text: str
+    blew_up: bool  # a numerical blow-up (forgivable after the release), not cloth off the table
+
+    def __str__(self) -> str:
+        return self.text
+
+
 class ClothMonitor:
     """Tracks the cloth step by step: mean speed, faults, and the last good positions."""
 
@@ -88,7 +99,6 @@ class ClothMonitor:
         self._newer_good: np.ndarray | None = None
         self._since_good = 0
         self._fast = 0
-        self.blew_up = False  # the last fault was a numerical blow-up (not cloth off the table)
 
     def reset(self, positions: np.ndarray, settled: bool = True) -> None:
         self.prev = positions.copy()
@@ -99,29 +109,27 @@ class ClothMonitor:
         self._since_good = 0
         self._fast = 0
 
-    def after_step(self, v: np.ndarray) -> str:
-        """Update with the new positions; returns a fault description or ""."""
+    def after_step(self, v: np.ndarray) -> ClothFault | None:
+        """Update with the new positions; returns what is wrong with them, if anything."""
         b = self.b
         dt = b.world.config.time_step
-        self.blew_up = True
         if not np.all(np.isfinite(v)):
-            return "the cloth blew up (non-finite vertex positions)"
+            return ClothFault("the cloth blew up (non-finite vertex positions)", blew_up=True)
         speed = np.linalg.norm(v - self.prev, axis=1) / dt if self.prev is not None else np.zeros(len(v))
         self.prev = v
         lim = b.fault_limits
         vmax = float(speed.max())
         self._fast = self._fast + 1 if vmax > lim.max_speed else 0
         if self._fast >= lim.speed_steps:
-            return f"the cloth blew up (a vertex moved at {vmax:.1f} m/s, limit {lim.max_speed})"
+            return ClothFault(f"the cloth blew up (a vertex moved at {vmax:.1f} m/s, limit {lim.max_speed})", True)
         e, rest = b.edges, b.rest_lengths
         stretch = float((np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) / rest).max())
         if stretch > lim.max_stretch:
-            return f"the cloth blew up (an edge stretched {stretch:.1f}x, limit {lim.max_stretch})"
+            return ClothFault(f"the cloth blew up (an edge stretched {stretch:.1f}x, limit {lim.max_stretch})", True)
         hx, hy = b.world.config.table_half
         out = (np.abs(v[:, 0]) > hx + lim.off_table) | (np.abs(v[:, 1]) > hy + lim.off_table) | (v[:, 2] < lim.min_z)
-        self.blew_up = False
         if out.any():
-            return f"the cloth left the table ({int(out.sum())} vertices off it)"
+            return ClothFault(f"the cloth left the table ({int(out.sum())} vertices off it)", blew_up=False)
         alpha = min(1.0, dt / max(b.settle.window, dt))
         self.mean_speed += alpha * (float(speed.mean()) - self.mean_speed)
         self.settled = self.mean_speed < b.settle.mean_speed
@@ -131,7 +139,7 @@ class ClothMonitor:
             # pushed into each other) that blew up, and re-explodes at once (measured).
             self.last_good, self._newer_good = self._newer_good, v.copy()
             self._since_good = 0
-        return ""
+        return None
 
 
 class SimMotion:
@@ -227,7 +235,7 @@ class SimMotion:
             w.step(self.substeps)
             self.physics_steps += 1
             fault = b.monitor.after_step(w.vertices())
-            if (fault and b.monitor.blew_up and self._released()
+            if (fault and fault.blew_up and self._released()
                     and len(self.recovered) < b.fault_limits.recoveries_after_release):
                 self.recovered.append(f"{fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)})")
                 b._restore_last_good()

@@ -16,7 +16,7 @@ do), so the expert funnel and the fold measurement work here too.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +26,9 @@ from .calibration import require_calibration
 from .camera import Frame, Intrinsics
 from .config import UR5Config
 from .sim_driver import SimArmDriver
+
+if TYPE_CHECKING:  # the sim is imported when the cell is built, not with this module
+    from funnels.robots.sim.primitives import ClothFault
 
 ARMS = ("left", "right")
 
@@ -89,7 +92,7 @@ class _CellMotion:
             return self.status
         cell = self.cell
         fault = cell.step_cell(cell.tick_time, self.substeps)
-        if (fault and cell.sim.monitor.blew_up and self._released()
+        if (fault and fault.blew_up and self._released()
                 and len(self.recovered) < cell.sim.fault_limits.recoveries_after_release):
             # As the sim backend's motions: a blow-up once the cloth is let go is the stacked
             # layers, not the action; the cell already restored the last good state.
@@ -182,10 +185,10 @@ class SimulatedCellBackend(UR5Backend):
         if self._active is None:
             self.step_cell(dt)
 
-    def step_cell(self, dt: float, substeps: int = 1) -> str:
+    def step_cell(self, dt: float, substeps: int = 1) -> ClothFault | None:
         """Advance the cell by ``dt``: controllers integrate, the grippers follow their TCPs,
         physics steps (``substeps`` per time step, as the sim backend's motion would).
-        Returns the cloth fault that ended it (state restored), or ""."""
+        Returns the cloth fault that ended it (state restored), or None."""
         sim, world = self.sim, self.sim.world
         ts = world.config.time_step
         for _ in range(max(1, int(round(dt / ts)))):
@@ -213,7 +216,7 @@ class SimulatedCellBackend(UR5Backend):
         if self.log is not None and sim.garment is not None and hasattr(self.log, "mesh3d"):
             self.log.mesh3d("world/cloth", world.vertices(), sim.garment.triangles,
                             vertex_colors=sim._vertex_colors())
-        return ""
+        return None
 
     # ----------------------------------------------------------------- backend
     def start(self, action: Action) -> Any:
