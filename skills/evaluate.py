@@ -411,7 +411,10 @@ def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | No
 
 def _reference_path(references: str, tasks: str, index: int, category: str, target: dict[str, float],
                     backend: dict[str, Any]) -> Path:
-    tag = hashlib.sha1(json.dumps([tasks, target, backend], sort_keys=True).encode()).hexdigest()[:10]
+    """Where task ``index``'s reference fold is kept: named by the task file's content (not
+    its path, so a copy of the file elsewhere finds the same references), target and backend."""
+    content = hashlib.sha1(Path(tasks).read_bytes()).hexdigest()
+    tag = hashlib.sha1(json.dumps([content, target, backend], sort_keys=True).encode()).hexdigest()[:10]
     return Path(references) / f"{index:03d}_{category}_{tag}.npy"
 
 

@@ -45,6 +45,21 @@ def test_results_round_trip_through_the_csv(tmp_path: Path) -> None:
         assert again[start] == pytest.approx(first[start], nan_ok=True)
 
 
+def test_reference_folds_are_found_by_task_file_content_not_path(tmp_path: Path) -> None:
+    from funnels.skills.evaluate import _reference_path
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    for folder, data in (("a", b"tasks"), ("b", b"tasks")):
+        (tmp_path / folder / "t.npz").write_bytes(data)
+    target = {"x": 0.0, "y": 0.0, "theta": 0.0}
+    here, there = (_reference_path("refs", str(tmp_path / f / "t.npz"), 3, "shirt", target, {}) for f in "ab")
+    assert here == there and here.name.startswith("003_shirt_")
+    (tmp_path / "b" / "t.npz").write_bytes(b"other tasks")
+    assert _reference_path("refs", str(tmp_path / "b" / "t.npz"), 3, "shirt", target, {}) != here
+    assert _reference_path("refs", str(tmp_path / "a" / "t.npz"), 3, "shirt", {**target, "x": 0.1}, {}) != here
+
+
 def test_unknown_start_is_one_line_naming_the_choices(tmp_path: Path, capsys) -> None:
     tasks = tmp_path / "t.npz"
     tasks.write_bytes(b"")

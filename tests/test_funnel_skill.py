@@ -21,6 +21,21 @@ def tree(tmp_path: Path, body: str) -> Path:
     return path
 
 
+def run_in_sim(path: Path) -> tuple[runner.RunResult, list]:
+    """Run the tree on a fresh sim backend; also returns the actions that ran (a refused
+    one is replaced by the next)."""
+    from funnels.robots.sim.backend import SimBackend
+
+    backend = SimBackend()
+    started: list = []
+    start_motion = backend.start
+    backend.start = lambda action: (started.append(action), start_motion(action))[1]
+    try:
+        return runner.run(load_tree(path), backend, NullLog()), started
+    finally:
+        backend.close()
+
+
 @pytest.fixture(scope="module")
 def easy_task_file(tmp_path_factory) -> str:
     from funnels.robots.sim.tasks import generate_tasks, save_tasks
@@ -39,16 +54,7 @@ def test_canonicalize_align_improves_iou_on_an_easy_task(tmp_path: Path, easy_ta
             - reset_garment: {{tasks: "{easy_task_file}", index: 0}}
             - canonicalize_align: {{max_steps: 3, until: {{iou: 0.95}}, metrics: "{{funnel}}"}}
     """)
-    from funnels.robots.sim.backend import SimBackend
-
-    backend = SimBackend()
-    started: list = []  # the actions that ran (a refused one is replaced by the next)
-    start_motion = backend.start
-    backend.start = lambda action: (started.append(action), start_motion(action))[1]
-    try:
-        result = runner.run(load_tree(path), backend, NullLog())
-    finally:
-        backend.close()
+    result, started = run_in_sim(path)
     funnel = py_trees.blackboard.Blackboard.storage["/funnel"]
     history = funnel["history"]
     ious = [round(m["iou"], 3) for m in history]
@@ -84,16 +90,7 @@ def test_a_retry_after_a_later_failure_flings_even_when_converged(tmp_path: Path
                                             fling_on_retry: {str(fling_on_retry).lower()}}}
                     - condition: {{name: acted, expr: "funnel.steps >= 1"}}
     """)
-    from funnels.robots.sim.backend import SimBackend
-
-    backend = SimBackend()
-    started: list = []
-    start_motion = backend.start
-    backend.start = lambda action: (started.append(action), start_motion(action))[1]
-    try:
-        result = runner.run(load_tree(path), backend, NullLog())
-    finally:
-        backend.close()
+    result, started = run_in_sim(path)
     if fling_on_retry:
         assert result.status == "SUCCESS", result.reason
         assert [type(a).__name__ for a in started] == ["Fling"]
