@@ -122,7 +122,8 @@ class CanonicalizeAlign(FunnelsBehaviour):
                              f"best {self.best_iou:.3f})")
         try:
             primitives = ("fling",) if self.fling_next() else self.primitives
-            self.action = self.policy.act(obs, self.target, primitives=primitives, refused=self.refused)
+            self.action = self.policy.act(obs, self.target, primitives=primitives, refused=self.refused,
+                                          feasible=getattr(self.backend, "check", None))
         except ValueError as exc:
             raise SkillError(f"the {self.policy.name} policy found no action: {exc}") from None
         self.log_action(obs, self.action)

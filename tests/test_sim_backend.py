@@ -138,6 +138,46 @@ def test_unreachable_action_fails_and_nothing_moves(backend: SimBackend) -> None
     assert backend.time() == t0
 
 
+def test_dry_run_says_what_start_would_and_moves_nothing(backend: SimBackend, monkeypatch) -> None:
+    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+    v0, t0 = backend.world.vertices(), backend.time()
+    far = PickPlace(pick=(0.0, 0.2, 0.0), place=(0.0, 0.79, 0.0))
+    assert "reach" in backend.check(far) or "workspace" in backend.check(far)
+    near = PickPlace(pick=tuple(v0[0]), place=(float(v0[0, 0]), float(v0[0, 1]) - 0.05, 0.0))
+    assert backend.check(near) is None
+    np.testing.assert_array_equal(backend.world.vertices(), v0)
+    assert backend.time() == t0
+    solves = []
+    solve = backend.kin.solve
+    monkeypatch.setattr(backend.kin, "solve", lambda *a, **k: (solves.append(1), solve(*a, **k))[1])
+    motion = backend.start(near)
+    assert motion.poll() is MotionStatus.RUNNING and solves == []  # the checked plan is the one started
+    motion.cancel()
+    backend.world.set_vertices(v0 + np.array([0.0, 0.01, 0.0]))
+    assert backend.check(near) is None and solves  # another state: solved again
+
+
+def test_expert_flings_only_what_the_arms_can_do(backend: SimBackend) -> None:
+    """A crumpled shirt pushed 40 cm to the right: the aligned fling's left grasp is out of
+    the left arm's reach. With the backend's dry run, the expert drags it back first."""
+    from funnels.robots.base import Pose2D
+    from funnels.skills.policies.expert import ExpertPolicy
+
+    backend.reset(make_task("shirt", "hard", 100, 0, world=backend.world, gen=CHEAP))
+    v = backend.world.vertices()
+    backend.world.set_vertices(v + np.array([0.4, 0.0, 0.0]))
+    obs = backend.observe()
+    blind = ExpertPolicy().act(obs, Pose2D())
+    assert isinstance(blind, Fling) and "cannot reach" in backend.check(blind)
+    expert = ExpertPolicy()
+    action = expert.act(obs, Pose2D(), feasible=backend.check)
+    assert isinstance(action, PickPlace) and expert.last_info["why"] == "recentre"
+    assert backend.check(action) is None
+    assert action.place[0] < action.pick[0] - 0.2  # towards the target at the centre
+    centred = ExpertPolicy().act(backend.observe(), Pose2D(), feasible=backend.check, primitives=("fling",))
+    assert isinstance(centred, Fling)  # fling only: no recentring, the backend will say why
+
+
 def test_nested_settings_from_a_tree_file_reach_the_world() -> None:
     b = SimBackend(world={"material": {"friction": 0.3}, "table_friction": 0.9})
     try:

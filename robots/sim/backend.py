@@ -129,6 +129,7 @@ class SimBackend:
         self.last_motion_info: dict[str, Any] = {}
         self.pending_references: dict[tuple, Any] = {}  # reference.Prefetch by cache key
         self._reset_hooks: list[Any] = []
+        self._solved: tuple | None = None  # the last (state stamp, _solve result)
 
     # ------------------------------------------------------------------- protocol
     def time(self) -> float:
@@ -238,28 +239,51 @@ class SimBackend:
         self._require_reset()
         if self._motion is not None and self._motion.status is MotionStatus.RUNNING:
             return DoneMotion(MotionStatus.FAILURE, f"{type(action).__name__}: another motion is still running")
+        solved = self._solve(action)
+        if isinstance(solved, str):
+            return DoneMotion(MotionStatus.FAILURE, solved)
+        action, plan, times, q = solved
+        self._motion = SimMotion(self, plan, times, q, type(action).__name__, substeps=self.substeps_for(action))
+        return self._motion
+
+    def check(self, action: Action) -> str | None:
+        """Why ``action`` would be refused from the arms' current state (None: it would
+        start). A dry run of :meth:`start`'s planning and IK: nothing moves, and the
+        solution is kept for a ``start`` of the same action (an IK solve of a fling takes
+        0.3-0.6 s here)."""
+        self._require_reset()
+        solved = self._solve(action)
+        return solved if isinstance(solved, str) else None
+
+    def _solve(self, action: Action) -> tuple[Action, Any, np.ndarray, Any] | str:
+        """(completed action, plan, sample times, joint path), or why it is infeasible."""
+        stamp = (action, self._episode, self._clock, hash(self.world.vertices().round(5).tobytes()))
+        if self._solved is not None and self._solved[0] == stamp:
+            return self._solved[1]
         name = type(action).__name__
         try:
-            action = self._complete(action)
-            candidates = self._arm_candidates(action)
+            solved = self._plan_and_solve(action)
         except (TypeError, ValueError) as exc:
-            return DoneMotion(MotionStatus.FAILURE, f"{name}: {exc}")
+            solved = f"{name}: {exc}"
+        self._solved = (stamp, solved)
+        return solved
+
+    def _plan_and_solve(self, action: Action) -> tuple[Action, Any, np.ndarray, Any] | str:
+        name = type(action).__name__
+        action = self._complete(action)
+        candidates = self._arm_candidates(action)
         if isinstance(action, IronStroke) and self.world.iron is None:
-            return DoneMotion(MotionStatus.FAILURE, "IronStroke: this scene has no iron (use scene='ironing')")
+            return "IronStroke: this scene has no iron (use scene='ironing')"
         reasons = []
         home = self.kin.home_positions()
         for arm in candidates:
-            try:
-                plan = plan_action(action, self._ee, home, self.plan_config, arm=arm)
-            except ValueError as exc:
-                return DoneMotion(MotionStatus.FAILURE, f"{name}: {exc}")
+            plan = plan_action(action, self._ee, home, self.plan_config, arm=arm)
             times, paths = plan.sample(self.plan_sample)
             q, reason = self.kin.solve(times, paths, self._q)
             if not reason:
-                self._motion = SimMotion(self, plan, times, q, name, substeps=self.substeps_for(action))
-                return self._motion
+                return action, plan, times, q
             reasons.append(reason)
-        return DoneMotion(MotionStatus.FAILURE, f"{name} is infeasible: " + "; ".join(reasons))
+        return f"{name} is infeasible: " + "; ".join(reasons)
 
     def substeps_for(self, action: Action) -> int:
         """Physics steps per world time step for ``action`` (see ``pick_place_substeps``)."""

@@ -18,14 +18,17 @@ class Policy(Protocol):
     """What ``canonicalize_align`` asks for each step.
 
     ``refused`` holds the actions the backend refused since the last successful one, so a
-    policy can offer another; ``last_info`` describes the last choice for the log.
+    policy can offer another; ``feasible``, where the backend has a dry run
+    (``backend.check``), says why an action would be refused (None: it would start), so a
+    policy can rank its candidates before acting; ``last_info`` describes the last choice
+    for the log.
     """
 
     name: str
     last_info: dict[str, Any]
 
     def act(self, obs: Observation, target: Pose2D, *, primitives: Sequence[str],
-            refused: Sequence[Action] = ()) -> Action: ...
+            refused: Sequence[Action] = (), feasible: Callable[[Action], str | None] | None = None) -> Action: ...
 
 
 _POLICIES: dict[str, str] = {

@@ -16,8 +16,10 @@ belongs where in the goal, so it can do what the learned policy has to infer fro
   the whole garment onto the target). Corrections smaller than ``min_correction`` are not
   worth the disturbance a grasp causes, so the expert flings instead when nothing larger
   is left.
-- **Recentring**: when the backend refuses a fling (out of the arms' reach), one
-  pick&place drags the garment towards the target first.
+- **Staying feasible**: given the backend's dry run (``feasible``), the expert tries its
+  fling candidates in order (grasps moved inwards, then farther apart) and takes the first
+  the arms can do; when none can (the garment lies out of reach), or when the backend
+  refuses a fling, one pick&place drags the garment towards the target first.
 
 On a backend without privileged state it fails with a clear message.
 """
@@ -25,7 +27,7 @@ On a backend without privileged state it fails with a clear message.
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -59,6 +61,7 @@ class ExpertPolicy:
         shape_first_above: shape misfits (m) above this (and above the pose error) are
             fixed before the pose.
         drag_lift: lift of the two-arm drag (m): low, so the garment slides, not folds.
+        wider_grasps: the further grasp separations (m) tried when a fling is infeasible.
     """
 
     name = "expert"
@@ -79,6 +82,7 @@ class ExpertPolicy:
         min_pose_correction: float = 0.05,
         shape_first_above: float = 0.06,
         drag_lift: float = 0.06,
+        wider_grasps: Sequence[float] = (0.25, 0.35),
     ) -> None:
         self.pick_place_above = pick_place_above
         self.pick_place_above_coverage = pick_place_above_coverage
@@ -93,10 +97,13 @@ class ExpertPolicy:
         self.min_pose_correction = min_pose_correction
         self.shape_first_above = shape_first_above
         self.drag_lift = drag_lift
+        self.candidate_separations = (min_grasp_separation, *wider_grasps)
         self.last_info: dict[str, Any] = {}
 
     def act(self, obs: Observation, target: Pose2D, *, primitives: Sequence[str] = ("fling", "pick_place"),
-            refused: Sequence[Action] = ()) -> Action:
+            refused: Sequence[Action] = (), feasible: Callable[[Action], str | None] | None = None) -> Action:
+        """The next action. ``feasible``: the backend's dry run (why an action would be
+        refused, or None), used to pick a fling the arms can do."""
         verts = np.asarray(require_truth(obs, "vertices", "the expert policy"), dtype=np.float64)
         goal_now = require_truth(obs, "goal_vertices", "the expert policy")
         goal_pose = Pose2D(*require_truth(obs, "goal_pose", "the expert policy"))
@@ -126,11 +133,42 @@ class ExpertPolicy:
             self.last_info = {"primitive": "pick_place", "iou": mask_iou, "why": "recentre"}
             return self.recentre(verts, target, visible)
         self.last_info = {"primitive": "fling", "iou": mask_iou}
-        return self.aligned_fling(verts, canonical, target, obs, visible, len(refused))
+        if feasible is None:
+            return self.aligned_fling(verts, canonical, target, obs, visible, len(refused))
+        tried = []
+        for fling in self.fling_candidates(verts, canonical, target, obs, visible, len(refused)):
+            reason = feasible(fling)
+            if reason is None:
+                return fling
+            tried.append(fling)
+        if not tried:
+            raise ValueError(f"no two visible grasp points near the garment's top corners lie "
+                             f"{self.min_grasp_separation * 100:.0f} cm apart")
+        if "pick_place" in primitives:  # every fling out of reach: bring the garment closer
+            self.last_info = {"primitive": "pick_place", "iou": mask_iou, "why": "recentre"}
+            return self.recentre(verts, target, visible)
+        return tried[0]  # the backend refuses it, with its reason
 
     # ----------------------------------------------------------------- primitives
+    def fling_candidates(self, verts: np.ndarray, canonical: np.ndarray, target: Pose2D, obs: Observation,
+                         visible: np.ndarray, attempt: int) -> Iterator[Fling]:
+        """Aligned flings in order of preference, each with other grasps: moved inwards
+        (an arm at the edge of its reach), then farther apart on the table (two arms that
+        would come too close)."""
+        seen = set()
+        for separation in self.candidate_separations:
+            for extra in range(3):
+                try:
+                    fling = self.aligned_fling(verts, canonical, target, obs, visible, attempt + extra,
+                                               separation=separation)
+                except ValueError:
+                    continue
+                if (fling.left, fling.right) not in seen:
+                    seen.add((fling.left, fling.right))
+                    yield fling
+
     def aligned_fling(self, verts: np.ndarray, canonical: np.ndarray, target: Pose2D, obs: Observation,
-                      visible: np.ndarray, attempt: int) -> Fling:
+                      visible: np.ndarray, attempt: int, separation: float | None = None) -> Fling:
         ids = obs.truth.get("keypoint_ids", {})
         pair = next((p for p in GRASP_PAIRS if p[0] in ids and p[1] in ids), None)
         if pair is None:
@@ -139,7 +177,7 @@ class ExpertPolicy:
         # A refused fling (reach, clearance) retries with grasps moved inwards.
         inward = min(0.04 * attempt, 0.4 * float(np.linalg.norm(anchors[1] - anchors[0])))
         anchors = _inwards(anchors, inward)
-        grasps = self.grasp_pair(verts, canonical, anchors, np.flatnonzero(visible))
+        grasps = self.grasp_pair(verts, canonical, anchors, np.flatnonzero(visible), separation)
         # The left arm stands at -x: give it the grasp nearer its side, or the arms would
         # cross. Which shoulder lands where then follows; a mirrored landing is canonical.
         if verts[grasps[0], 0] > verts[grasps[1], 0]:
@@ -159,10 +197,11 @@ class ExpertPolicy:
         )
 
     def grasp_pair(self, verts: np.ndarray, canonical: np.ndarray, anchors: np.ndarray,
-                   candidates: np.ndarray) -> list[int]:
+                   candidates: np.ndarray, separation: float | None = None) -> list[int]:
         """The visible pair nearest (in the canonical garment) to the two anchors that lies
-        at least ``min_grasp_separation`` apart on the table: on a crumpled shirt the
-        shoulders often lie together, and two grippers that close collide."""
+        at least ``separation`` (default ``min_grasp_separation``) apart on the table: on a
+        crumpled shirt the shoulders often lie together, and two grippers that close collide."""
+        separation = self.min_grasp_separation if separation is None else separation
         near = []
         for anchor in anchors:
             d = np.linalg.norm(canonical[candidates, :2] - anchor, axis=1)
@@ -171,10 +210,10 @@ class ExpertPolicy:
         (ia, da), (ib, db) = near
         apart = np.linalg.norm(verts[ia, None, :2] - verts[None, ib, :2], axis=2)
         cost = da[:, None] + db[None, :]
-        cost[(apart < self.min_grasp_separation) | (ia[:, None] == ib[None, :])] = np.inf
+        cost[(apart < separation) | (ia[:, None] == ib[None, :])] = np.inf
         if not np.isfinite(cost).any():
             raise ValueError(f"no two visible grasp points near the garment's top corners lie "
-                             f"{self.min_grasp_separation * 100:.0f} cm apart")
+                             f"{separation * 100:.0f} cm apart")
         a, b = np.unravel_index(np.argmin(cost), cost.shape)
         return [int(ia[a]), int(ib[b])]
 

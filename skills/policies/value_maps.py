@@ -801,7 +801,7 @@ class ValueMapPolicy:
 
     def act(self, observation: Observation, target: Pose2D | Sequence[float] | None = None, *,
             primitives: Sequence[str] = PRIMITIVES, refused: Sequence[Action] = (),
-            mask: np.ndarray | None = None) -> Fling | PickPlace:
+            mask: np.ndarray | None = None, feasible: Any = None) -> Fling | PickPlace:
         """Choose and decode the best valid action.
 
         Args:
@@ -812,6 +812,8 @@ class ValueMapPolicy:
                 this policy are not offered again.
             mask: Cloth mask; default ``observation.truth["mask"]`` in the sim, else the
                 RGB colour mask (:func:`funnels.perception.masks.cloth_mask`).
+            feasible: The backend's dry run; not used (the reachability mask already
+                keeps the argmax to pixels the arms can reach).
 
         Raises:
             ValueError: No valid pixel (no cloth in view, nothing reachable).
