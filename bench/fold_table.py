@@ -6,6 +6,7 @@ Slow: an episode row is 30-150 s of wall time on one core here, so 50 tasks x 3 
 take about 1.5 hours with 2 workers. Before/after-fold images land in --out/images.
 
     python bench/fold_table.py [--n 50] [--workers 2] [--policy expert] [--out runs/fold_table]
+    python bench/fold_table.py --only 5,7,9 --starts funnel --out runs/fold_table_some  # some tasks again
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --threshold 0.2  # re-table
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --pictures docs/img/fold_threshold.png
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --before-after 2 --pictures docs/img/fold_before_after.png
@@ -88,6 +89,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--policy", default="expert")
     parser.add_argument("--starts", default=",".join(evaluate.FOLD_STARTS))
+    parser.add_argument("--only", help="comma-separated task indices to run instead of the first N (e.g. 5,7,9)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tasks-dir", type=Path, default=Path("runs/bench_tasks"))
     parser.add_argument("--out", type=Path, default=Path("runs/fold_table"))
@@ -120,7 +122,8 @@ def main() -> None:
     tasks = task_file(args.tasks_dir, "shirt", max(args.n, 50), args.seed)
     from funnels.behaviours.cli import policy_spec
 
-    results = evaluate.evaluate_fold(tasks, n=args.n, workers=args.workers, starts=args.starts.split(","),
+    only = [int(i) for i in args.only.split(",")] if args.only else None
+    results = evaluate.evaluate_fold(tasks, n=args.n, indices=only, workers=args.workers, starts=args.starts.split(","),
                                      policy=policy_spec(args.policy), out=args.out,
                                      images=str((args.out / "images").resolve()),
                                      references=str((args.out / "references").resolve()))
@@ -129,7 +132,7 @@ def main() -> None:
     print(evaluate.format_fold_table(summary))
     print(f"per-task rows in {path}; images in {args.out / 'images'}")
     cells = ", ".join(f"{k} {100 * v['success']:.1f}%" for k, v in summary.items())
-    print(f"fold success (R_unf <= {FOLD_SUCCESS_THRESHOLD}) on {args.n} hard shirts: {cells} "
+    print(f"fold success (R_unf <= {FOLD_SUCCESS_THRESHOLD}) on {len(only) if only else args.n} hard shirts: {cells} "
           f"[{time.monotonic() - start:.0f} s]")
 
 

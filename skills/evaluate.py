@@ -358,14 +358,18 @@ def _save_image(path: Path, rgb: np.ndarray) -> None:
 
 def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = FOLD_STARTS, workers: int = 2,
                   ray_address: str | None = None, progress: bool = True, out: Path | None = None,
-                  **episode: Any) -> list[FoldResult]:
-    """Every task of the file (or the first ``n``) from each start, in parallel workers.
-    ``out``: folds.csv there is rewritten after every episode, so Ctrl-C keeps what ran."""
+                  indices: Sequence[int] | None = None, **episode: Any) -> list[FoldResult]:
+    """Every task of the file (or the first ``n``, or those in ``indices``) from each start,
+    in parallel workers. ``out``: folds.csv there is rewritten after every episode, so
+    Ctrl-C keeps what ran."""
     from funnels.robots.sim.tasks import load_tasks
 
     count = len(load_tasks(tasks))
     path = str(Path(tasks).resolve())
-    indices = list(range(count if n is None else min(n, count)))
+    if indices is None:
+        indices = list(range(count if n is None else min(n, count)))
+    elif any(not 0 <= i < count for i in indices):
+        raise ValueError(f"task indices {sorted(set(indices))} are not all in {tasks} (it holds {count} tasks)")
     if episode.get("references") and len(starts) > 1:
         # One reference job per task first, so every row of a task measures against it.
         keep = {k: episode[k] for k in ("backend", "target", "references") if k in episode}
