@@ -61,7 +61,6 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
                        target: dict[str, float] | None = None) -> EpisodeResult:
     """One funnel episode on task ``index`` of ``tasks``, in this process."""
     from funnels.behaviours import runner
-    from funnels.behaviours.loader import load_tree
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.base import make_backend
 
@@ -70,10 +69,7 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
     text = FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until, steps=steps,
                               policy=json.dumps(policy), primitives=primitives)
     start = time.monotonic()
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "episode.yaml"
-        path.write_text(text)
-        built = load_tree(path)
+    built = _load_text(text, "episode")
     sim = make_backend("sim", backend or {})
     try:
         runner.run(built, sim, NullLog(), max_ticks=200_000)
@@ -249,7 +245,6 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     would differ from row to row (in a fresh process it is the same every time).
     """
     from funnels.behaviours import runner
-    from funnels.behaviours.loader import load_tree
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.base import make_backend
     from funnels.skills.episode import REFERENCE_LIFT, reference_fold
@@ -286,11 +281,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     result = FoldResult(index, start)
     sim = make_backend("sim", backend)
     try:
-        with tempfile.TemporaryDirectory() as tmp:
-            trees = {}
-            for name, text in texts.items():
-                (Path(tmp) / f"{name}.yaml").write_text(text)
-                trees[name] = load_tree(Path(tmp) / f"{name}.yaml")
+        trees = {name: _load_text(text, name) for name, text in texts.items()}
         sim.reset(task)
         stored = None
         if references:
@@ -307,18 +298,18 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
             _save_image(Path(images) / f"{index:03d}_reference.png", sim.observe().rgb)
         started = sim.start
         sim.start = lambda action: (setattr(result, "steps", result.steps + 1), started(action))[1]
-        unfolded = _ran(runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(),
-                                   max_ticks=200_000))
-        sim.start = started
+        try:  # count the unfolding actions
+            unfolded = _ran(runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(),
+                                       max_ticks=200_000))
+        finally:
+            sim.start = started
         before = sim.observe()
         result.iou = measure(before, pose)["iou"]
         if funnel_row and unfolded.status != "SUCCESS":
             result.fold_error = unfolded.reason  # no keypoints after every attempt: the tree stops here
         else:
             keypoints = py_trees.blackboard.Blackboard.storage.get("/keypoints") if funnel_row else None
-            with tempfile.TemporaryDirectory() as tmp:
-                (Path(tmp) / "fold.yaml").write_text(fold_text)
-                fold_tree = load_tree(Path(tmp) / "fold.yaml", overrides={"keypoints": keypoints} if funnel_row else None)
+            fold_tree = _load_text(fold_text, "fold", overrides={"keypoints": keypoints} if funnel_row else None)
             folded = _ran(runner.run(fold_tree, sim, NullLog(), max_ticks=200_000))
             if folded.status != "SUCCESS":
                 result.fold_error = folded.reason
@@ -335,6 +326,16 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         sim.close()
     result.wall = time.monotonic() - t0
     return result
+
+
+def _load_text(text: str, name: str, overrides: dict[str, Any] | None = None) -> Any:
+    """A tree from YAML text (the loader reads files: its errors name a file and line)."""
+    from funnels.behaviours.loader import load_tree
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / f"{name}.yaml"
+        path.write_text(text)
+        return load_tree(path, overrides=overrides)
 
 
 def _ran(result: Any) -> Any:

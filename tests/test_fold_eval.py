@@ -60,6 +60,36 @@ def test_reference_folds_are_found_by_task_file_content_not_path(tmp_path: Path)
     assert _reference_path("refs", str(tmp_path / "a" / "t.npz"), 3, "shirt", {**target, "x": 0.1}, {}) != here
 
 
+def test_the_funnel_row_runs_what_fold_shirt_runs() -> None:
+    """The table's funnel row is an inline copy of trees/subtrees/funnel_keypoints.yaml (with
+    the evaluation's policy, steps and detector): with its defaults, the same nodes."""
+    import inspect
+    import json
+
+    import yaml
+
+    from funnels.skills import evaluate
+
+    defaults = {k: v.default for k, v in inspect.signature(evaluate.run_fold_episode).parameters.items()}
+    text = evaluate.FUNNEL_KEYPOINTS_TREE.format(
+        target="{x: 0, y: 0, theta: 0}", tasks="t.npz", index=0, until=json.dumps({"iou": defaults["stop_iou"]}),
+        steps=defaults["steps"], policy=json.dumps(defaults["policy"]), detector=defaults["detector"],
+        attempts=defaults["funnel_attempts"])
+    row = yaml.safe_load(text)["root"]["sequence"][1]["retry"]
+    sub = yaml.safe_load((REPO / "trees/subtrees/funnel_keypoints.yaml").read_text())
+    args = {k: v.get("default") for k, v in sub["args"].items()}
+    retry = sub["root"]["retry"]
+    assert row["attempts"] == retry["attempts"]
+    funnel_row, detect_row = row["child"]["sequence"]
+    funnel_sub, detect_sub = retry["child"]["sequence"]["children"]
+    assert list(funnel_row) == list(funnel_sub) == ["canonicalize_align"]
+    f_row, f_sub = funnel_row["canonicalize_align"], funnel_sub["canonicalize_align"]
+    assert f_row["until"] == args["until"] and f_row["max_steps"] == args["max_steps"]
+    assert f_row["policy"] == f_sub["policy"]
+    assert set(f_row) - {"name"} == set(f_sub) - {"name"}
+    assert detect_row == detect_sub
+
+
 def test_unknown_start_is_one_line_naming_the_choices(tmp_path: Path, capsys) -> None:
     tasks = tmp_path / "t.npz"
     tasks.write_bytes(b"")
