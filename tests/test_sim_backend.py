@@ -12,7 +12,7 @@ import os
 import numpy as np
 import pytest
 
-from funnels.robots.base import Backend, Fling, Home, IronStroke, MotionStatus, PickPlace, Pose2D, make_backend
+from funnels.robots.base import Backend, DualPickPlace, Fling, Home, IronStroke, MotionStatus, PickPlace, Pose2D, make_backend
 from funnels.robots.sim.backend import SimBackend
 from funnels.robots.sim.camera import cloth_mask_from_rgb
 from funnels.robots.sim.garments import CATEGORIES, make_garment
@@ -160,7 +160,6 @@ def test_dry_run_says_what_start_would_and_moves_nothing(backend: SimBackend, mo
 def test_expert_flings_only_what_the_arms_can_do(backend: SimBackend) -> None:
     """A crumpled shirt pushed 40 cm to the right: the aligned fling's left grasp is out of
     the left arm's reach. With the backend's dry run, the expert drags it back first."""
-    from funnels.robots.base import Pose2D
     from funnels.skills.policies.expert import ExpertPolicy
 
     backend.reset(make_task("shirt", "hard", 100, 0, world=backend.world, gen=CHEAP))
@@ -176,6 +175,24 @@ def test_expert_flings_only_what_the_arms_can_do(backend: SimBackend) -> None:
     assert action.place[0] < action.pick[0] - 0.2  # towards the target at the centre
     centred = ExpertPolicy().act(backend.observe(), Pose2D(), feasible=backend.check, primitives=("fling",))
     assert isinstance(centred, Fling)  # fling only: no recentring, the backend will say why
+
+
+def test_expert_passes_over_corrections_the_arms_cannot_do(backend: SimBackend) -> None:
+    """A flat shirt 6 cm off its target: the expert's correction is a two-arm drag; when
+    the dry run refuses every drag, it tries three grasps, then offers something else."""
+    from funnels.skills.policies.expert import ExpertPolicy
+
+    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+    backend.world.set_vertices(backend.world.vertices() + np.array([0.06, 0.0, 0.0]))
+    obs = backend.observe()
+    assert isinstance(ExpertPolicy().act(obs, Pose2D()), DualPickPlace)
+    asked = []
+    no_drags = lambda a: (asked.append(a), "no" if isinstance(a, DualPickPlace) else None)[1]  # noqa: E731
+    action = ExpertPolicy().act(obs, Pose2D(), feasible=no_drags)
+    assert not isinstance(action, DualPickPlace)
+    drags = [a for a in asked if isinstance(a, DualPickPlace)]
+    assert len(drags) == 3 and len({a.left for a in drags}) == 3  # three different grasps, each asked once
+    assert asked[-1] == action
 
 
 def test_nested_settings_from_a_tree_file_reach_the_world() -> None:

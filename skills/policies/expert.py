@@ -62,6 +62,7 @@ class ExpertPolicy:
             fixed before the pose.
         drag_lift: lift of the two-arm drag (m): low, so the garment slides, not folds.
         wider_grasps: the further grasp separations (m) tried when a fling is infeasible.
+        max_correction_checks: dry runs spent on finding a feasible correction.
     """
 
     name = "expert"
@@ -83,6 +84,7 @@ class ExpertPolicy:
         shape_first_above: float = 0.06,
         drag_lift: float = 0.06,
         wider_grasps: Sequence[float] = (0.25, 0.35),
+        max_correction_checks: int = 6,
     ) -> None:
         self.pick_place_above = pick_place_above
         self.pick_place_above_coverage = pick_place_above_coverage
@@ -98,6 +100,7 @@ class ExpertPolicy:
         self.shape_first_above = shape_first_above
         self.drag_lift = drag_lift
         self.candidate_separations = (min_grasp_separation, *wider_grasps)
+        self.max_correction_checks = max_correction_checks
         self.last_info: dict[str, Any] = {}
 
     def act(self, obs: Observation, target: Pose2D, *, primitives: Sequence[str] = ("fling", "pick_place"),
@@ -122,7 +125,7 @@ class ExpertPolicy:
             and mask_iou < self.pick_place_above
         use_fling = "fling" in primitives and ("pick_place" not in primitives or far)
         if not use_fling:
-            action = self.correction(verts, goal, canonical, obs, visible, refused)
+            action = self.correction(verts, goal, canonical, obs, visible, refused, feasible)
             if action is not None:
                 self.last_info = {"primitive": "pick_place", "iou": mask_iou}
                 return action
@@ -218,11 +221,35 @@ class ExpertPolicy:
         return [int(ia[a]), int(ib[b])]
 
     def correction(self, verts: np.ndarray, goal: np.ndarray, canonical: np.ndarray, obs: Observation,
-                   visible: np.ndarray, refused: Sequence[Action]) -> Action | None:
+                   visible: np.ndarray, refused: Sequence[Action],
+                   feasible: Callable[[Action], str | None] | None = None) -> Action | None:
         """Shape first, then pose: a pick&place that moves the worst-placed visible vertex to
         where the best-aligned goal has it (fixing a sleeve does not drag the garment
         towards the target, which a single grasp cannot do without deforming it); once the
-        shape is right, a two-arm drag that slides the whole garment onto the target."""
+        shape is right, a two-arm drag that slides the whole garment onto the target.
+        With ``feasible``, candidates the arms cannot do are passed over (a few checks at most)."""
+        checks = [self.max_correction_checks]
+
+        def ok(action: Action | None) -> bool:
+            if action is None or feasible is None:
+                return action is not None
+            if checks[0] <= 0:  # out of checks: offer it, the backend says why if it must
+                return True
+            checks[0] -= 1
+            return feasible(action) is None
+
+        drags: list[DualPickPlace | None] = []
+
+        def drag() -> DualPickPlace | None:
+            if not drags:  # once: the pose branch and the last resort ask for the same drag
+                for extra in range(3 if feasible is not None else 1):  # grasps further inwards
+                    action = self.rigid_drag(verts, goal, canonical, obs, visible, refused, extra)
+                    if action is None or ok(action):
+                        break
+                    action = None
+                drags.append(action)
+            return drags[0]
+
         mirror_index = obs.truth.get("mirror_index")
         fit = rewards(verts, goal, canonical=canonical, mirror_index=mirror_index)
         if fit.mirrored:
@@ -234,23 +261,26 @@ class ExpertPolicy:
         skip = {tuple(np.round(a.pick, 4)) for a in refused if isinstance(a, PickPlace)}
         if pose >= self.min_pose_correction and (shape.max() < max(self.shape_first_above, pose)
                                                  or any(isinstance(a, PickPlace) for a in refused)):
-            drag = self.rigid_drag(verts, goal, canonical, obs, visible, refused)
-            if drag is not None:
-                return drag
+            action = drag()
+            if action is not None:
+                return action
         for i in np.argsort(-shape)[:20]:
             if shape[i] < self.min_correction:
                 break
             pick = tuple(float(c) for c in verts[i])
             if tuple(np.round(pick, 4)) in skip:
                 continue
-            return PickPlace(pick=pick, place=(float(aligned[i, 0]), float(aligned[i, 1]), 0.0), lift=self.lift)
+            action = PickPlace(pick=pick, place=(float(aligned[i, 0]), float(aligned[i, 1]), 0.0), lift=self.lift)
+            if ok(action):
+                return action
         if pose >= self.min_pose_correction:
-            return self.rigid_drag(verts, goal, canonical, obs, visible, refused)
+            return drag()
         return None
 
     def rigid_drag(self, verts: np.ndarray, goal: np.ndarray, canonical: np.ndarray, obs: Observation,
-                   visible: np.ndarray, refused: Sequence[Action]) -> DualPickPlace | None:
-        """Both arms grasp the garment near its top corners and slide it onto the goal."""
+                   visible: np.ndarray, refused: Sequence[Action], extra: int = 0) -> DualPickPlace | None:
+        """Both arms grasp the garment near its top corners and slide it onto the goal
+        (grasps moved inwards after each refused drag, and ``extra`` steps more)."""
         if sum(isinstance(a, DualPickPlace) for a in refused) >= 2:
             return None
         ids = obs.truth.get("keypoint_ids", {})
@@ -258,7 +288,7 @@ class ExpertPolicy:
         if pair is None:
             return None
         anchors = canonical[[ids[pair[0]], ids[pair[1]]], :2]
-        inward = 0.05 * (1 + sum(isinstance(a, DualPickPlace) for a in refused))
+        inward = 0.05 * (1 + extra + sum(isinstance(a, DualPickPlace) for a in refused))
         anchors = _inwards(anchors, inward)
         try:
             i, j = self.grasp_pair(verts, canonical, anchors, np.flatnonzero(visible))
