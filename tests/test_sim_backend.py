@@ -343,6 +343,25 @@ def test_monitor_flags_non_finite_and_off_table(backend: SimBackend) -> None:
     assert mon.after_step(v) is None
 
 
+def test_a_motion_may_start_from_an_edge_stretched_near_the_limit(backend: SimBackend) -> None:
+    """A vertex caught between layers keeps its edges stretched after a restore: a motion
+    from there is not refused at its first step, but stretching it further still is."""
+    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+    mon = ClothMonitor(backend)
+    v = backend.world.vertices()
+    i, j = backend.edges[0]
+    caught = v.copy()
+    caught[i] = v[j] + (v[i] - v[j]) * 12.5  # its edges stretched over the 12x limit
+    start = mon.stretch(caught)
+    mon.reset(v)
+    assert f"stretched {start:.1f}x, limit 12.0" in str(mon.after_step(caught))
+    mon.reset(caught)  # restored there, or a motion begins there
+    assert mon.after_step(caught) is None
+    worse = v.copy()
+    worse[i] = v[j] + (v[i] - v[j]) * 12.5 * 1.4
+    assert f"limit {1.25 * start:.1f}" in str(mon.after_step(worse))  # one fast step is no speed fault
+
+
 class _Log:
     def __init__(self) -> None:
         self.meshes: list[tuple] = []

@@ -42,6 +42,11 @@ class FaultLimits:
             stretch reaches 1.7-2.2x near seams and grasps, and 5x next to a grasp
             while a fling drags the cloth over the table, 8.5x while a fold carries the
             top half over the bottom one; blow-ups 13x to thousands).
+        stuck_growth: a motion that starts with an edge already stretched near the limit
+            (a vertex caught between layers, still there after a restore) may stretch it
+            this much further before it counts: else every action from such a state
+            failed at its first step and the funnel gave up (folding table, 2 of 50 hard
+            shirts: 12.0-12.2x "blow-ups" at t = 0 of the approach).
         off_table: how far (m) beyond the table edge a vertex may hang.
         min_z: any vertex below this height (m) fell off the table or through it.
         recoveries_after_release: a blow-up once both grippers have let go is the
@@ -55,6 +60,7 @@ class FaultLimits:
     max_speed: float = 15.0
     speed_steps: int = 4
     max_stretch: float = 12.0
+    stuck_growth: float = 1.25
     off_table: float = 0.3
     min_z: float = -0.15
     recoveries_after_release: int = 3
@@ -99,8 +105,10 @@ class ClothMonitor:
         self._newer_good: np.ndarray | None = None
         self._since_good = 0
         self._fast = 0
+        self.stretch_at_start = 0.0
 
     def reset(self, positions: np.ndarray, settled: bool = True) -> None:
+        self.begin_motion(positions)
         self.prev = positions.copy()
         self.mean_speed = 0.0
         self.settled = settled
@@ -108,6 +116,16 @@ class ClothMonitor:
         self._newer_good = positions.copy()
         self._since_good = 0
         self._fast = 0
+
+    def begin_motion(self, positions: np.ndarray) -> None:
+        """A motion (or a restored state) starts from ``positions``: the stretch limit
+        allows for what is already there."""
+        self.stretch_at_start = self.stretch(positions)
+
+    def stretch(self, v: np.ndarray) -> float:
+        """The largest edge length over rest length."""
+        e, rest = self.b.edges, self.b.rest_lengths
+        return float((np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) / rest).max())
 
     def after_step(self, v: np.ndarray) -> ClothFault | None:
         """Update with the new positions; returns what is wrong with them, if anything."""
@@ -122,10 +140,10 @@ class ClothMonitor:
         self._fast = self._fast + 1 if vmax > lim.max_speed else 0
         if self._fast >= lim.speed_steps:
             return ClothFault(f"the cloth blew up (a vertex moved at {vmax:.1f} m/s, limit {lim.max_speed})", True)
-        e, rest = b.edges, b.rest_lengths
-        stretch = float((np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) / rest).max())
-        if stretch > lim.max_stretch:
-            return ClothFault(f"the cloth blew up (an edge stretched {stretch:.1f}x, limit {lim.max_stretch})", True)
+        stretch = self.stretch(v)
+        limit = max(lim.max_stretch, lim.stuck_growth * self.stretch_at_start)
+        if stretch > limit:
+            return ClothFault(f"the cloth blew up (an edge stretched {stretch:.1f}x, limit {limit:.1f})", True)
         hx, hy = b.world.config.table_half
         out = (np.abs(v[:, 0]) > hx + lim.off_table) | (np.abs(v[:, 1]) > hy + lim.off_table) | (v[:, 2] < lim.min_z)
         if out.any():
@@ -173,6 +191,7 @@ class SimMotion:
         self.steps = 0
         self.physics_steps = 0
         self._yaw = _stroke_yaw(plan)
+        backend.monitor.begin_motion(backend.world.vertices())
 
     # ------------------------------------------------------------------ protocol
     def poll(self) -> MotionStatus:
