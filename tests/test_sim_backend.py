@@ -157,6 +157,34 @@ def test_dry_run_says_what_start_would_and_moves_nothing(backend: SimBackend, mo
     assert backend.check(near) is None and solves  # another state: solved again
 
 
+def test_a_pick_place_starts_from_the_cloth_at_rest(backend: SimBackend, monkeypatch) -> None:
+    """The world is rebuilt around the cloth where it lies (zero velocities) before a
+    pick&place, not before a fling, and not when switched off."""
+    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+    v0 = backend.world.vertices()
+    loads = []
+    load = backend.world.load
+    monkeypatch.setattr(backend.world, "load", lambda *a, **k: (loads.append(a[1].copy()), load(*a, **k))[1])
+    near = PickPlace(pick=tuple(v0[0]), place=(float(v0[0, 0]), float(v0[0, 1]) - 0.05, 0.0))
+    for rest in (True, False):
+        backend.rest_before_pick_place = rest
+        loads.clear()
+        motion = backend.start(near)
+        assert motion.poll() is MotionStatus.RUNNING
+        assert len(loads) == int(rest), rest
+        if rest:
+            np.testing.assert_array_equal(loads[0], v0)  # where it lay
+        motion.cancel()
+        backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+    backend.rest_before_pick_place = True
+    loads.clear()
+    ids = backend.observe().truth["keypoint_ids"]
+    shoulders = [tuple(v0[ids[k]]) for k in ("left_shoulder", "right_shoulder")]
+    fling = backend.start(Fling(left=min(shoulders), right=max(shoulders), place=(0.0, 0.0)))
+    assert fling.poll() is MotionStatus.RUNNING and loads == []
+    fling.cancel()
+
+
 def test_expert_flings_only_what_the_arms_can_do(backend: SimBackend) -> None:
     """A crumpled shirt pushed 40 cm to the right: the aligned fling's left grasp is out of
     the left arm's reach. With the backend's dry run, the expert drags it back first."""

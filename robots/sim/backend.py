@@ -60,6 +60,10 @@ class SimBackend:
             else the nearest one within the fallback (m).
         pick_place_substeps: physics steps per world time step while a pick&place (folds
             included) runs: four-layer folds blew up at 1/240 s where 1/480 s held.
+        rest_before_pick_place: before a pick&place (folds included) starts, rebuild the
+            world with the cloth where it lies, at rest (zero velocities, a fresh physics
+            client): what a real shirt does between two actions, where the sim's
+            self-collision jitter keeps it creeping and its state depends on the history.
         world / kinematics / plans / camera / faults / settle / generation: the
             sub-configs (dataclasses or dicts of their fields).
     """
@@ -81,6 +85,7 @@ class SimBackend:
         grasp_radius: float = 0.01,
         grasp_fallback: float = 0.04,
         pick_place_substeps: int = 2,
+        rest_before_pick_place: bool = True,
         world: WorldConfig | dict | None = None,
         kinematics: KinematicsConfig | dict | None = None,
         plans: PlanConfig | dict | None = None,
@@ -109,6 +114,7 @@ class SimBackend:
         if pick_place_substeps < 1:
             raise ValueError(f"pick_place_substeps must be >= 1, not {pick_place_substeps}")
         self.pick_place_substeps = pick_place_substeps
+        self.rest_before_pick_place = rest_before_pick_place
         self.world = SimWorld(_cfg(WorldConfig, world))
         self.kin = DualArm(_cfg(KinematicsConfig, kinematics))
         self.plan_config = _cfg(PlanConfig, plans)
@@ -243,6 +249,8 @@ class SimBackend:
         if isinstance(solved, str):
             return DoneMotion(MotionStatus.FAILURE, solved)
         action, plan, times, q = solved
+        if self.rest_before_pick_place and isinstance(action, (PickPlace, DualPickPlace)):
+            self._bring_to_rest()
         self._motion = SimMotion(self, plan, times, q, type(action).__name__, substeps=self.substeps_for(action))
         return self._motion
 
@@ -389,6 +397,11 @@ class SimBackend:
         self._q = motion.joint_positions()
         self._ee = {a: self.kin.arms[a].fk(q)[0] for a, q in self._q.items()}
         self.last_motion_info = motion.info()
+
+    def _bring_to_rest(self) -> None:
+        """The cloth where it lies, in a rebuilt world: zero velocities, no contact history."""
+        self.world.load(self.garment, self.world.vertices(), self.task.scene if self.task else "table")
+        self.monitor.reset(self.world.vertices(), settled=True)
 
     def _restore_last_good(self) -> None:
         good = self.monitor.last_good
