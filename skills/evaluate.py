@@ -317,7 +317,8 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         if measured.status != "SUCCESS":
             raise RuntimeError(measured.reason)
         fold = py_trees.blackboard.Blackboard.storage["/fold"]
-        result.success, result.r_unf, result.r_ca = bool(fold["success"]), fold["r_unf"], fold["r_ca"]
+        result.success = bool(fold["success"]) and not result.fold_error  # as the tree: it stops there
+        result.r_unf, result.r_ca = fold["r_unf"], fold["r_ca"]
         if images:
             _save_images(Path(images), result, before.rgb, sim.observe().rgb)
     except Exception as exc:  # one broken episode must not end the evaluation
@@ -474,7 +475,8 @@ def _tick_fold(bar: Any, r: FoldResult) -> None:
 def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None) -> dict[str, dict[str, float]]:
     """Per start: success rate by R_unf (and by R_CA) under ``threshold`` (default
     measure_fold's) with its standard error, mean R_unf / R_CA, the IoU the fold began
-    from, and the count. A broken episode counts as a failure."""
+    from, and the count. A broken episode, or one whose unfolding or fold failed, counts
+    as a failure."""
     from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD
 
     threshold = FOLD_SUCCESS_THRESHOLD if threshold is None else threshold
@@ -483,8 +485,10 @@ def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None
         rows = [r for r in results if r.start == start]
         if not rows:
             continue
-        ok = np.array([r.r_unf <= threshold for r in rows], dtype=float)  # NaN compares False
-        ok_ca = np.array([r.r_ca <= threshold for r in rows], dtype=float)
+        # A fold a skill refused or failed (a blow-up, restored) is a failure even if what it
+        # left measures close: fold_shirt.yaml stops there. NaN compares False.
+        ok = np.array([r.r_unf <= threshold and not r.fold_error for r in rows], dtype=float)
+        ok_ca = np.array([r.r_ca <= threshold and not r.fold_error for r in rows], dtype=float)
         measured = [r for r in rows if not r.error]
         out[start] = {
             "n": len(rows),

@@ -29,9 +29,12 @@ def test_success_rates_follow_the_threshold_and_broken_episodes_count_as_failure
     s = summarise_fold(rows(), threshold=0.1)
     assert s["crumpled"]["success"] == 0.0 and s["crumpled"]["errors"] == 1
     assert s["crumpled"]["r_unf"] == pytest.approx(0.40)  # the broken one has no R_unf to average
-    assert s["funnel"]["success"] == 0.5 and s["funnel"]["success_ca"] == 1.0
+    assert s["funnel"]["success"] == 0.5 and s["funnel"]["success_ca"] == 0.5
     assert s["funnel"]["refused"] == 0.5
-    assert summarise_fold(rows(), threshold=0.2)["funnel"]["success"] == 1.0
+    # A fold a skill refused or failed counts as a failure however close it measures
+    # (fold_shirt.yaml stops there), at any threshold.
+    assert summarise_fold(rows(), threshold=0.2)["funnel"]["success"] == 0.5
+    assert summarise_fold(rows(), threshold=0.2)["crumpled"]["success"] == 0.0
     assert "fling" not in s  # rows that were not run are not reported
 
 
