@@ -250,7 +250,7 @@ class SimBackend:
             return DoneMotion(MotionStatus.FAILURE, solved)
         action, plan, times, q = solved
         if self.rest_before_pick_place and isinstance(action, (PickPlace, DualPickPlace)):
-            self._bring_to_rest()
+            self.bring_to_rest()
         self._motion = SimMotion(self, plan, times, q, type(action).__name__, substeps=self.substeps_for(action))
         return self._motion
 
@@ -398,7 +398,7 @@ class SimBackend:
         self._ee = {a: self.kin.arms[a].fk(q)[0] for a, q in self._q.items()}
         self.last_motion_info = motion.info()
 
-    def _bring_to_rest(self) -> None:
+    def bring_to_rest(self) -> None:
         """The cloth where it lies, in a rebuilt world: zero velocities, no contact history."""
         self.world.load(self.garment, self.world.vertices(), self.task.scene if self.task else "table")
         self.monitor.reset(self.world.vertices(), settled=True)

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..base import Action, CameraModel, DoneMotion, MotionStatus, Observation
+from ..base import Action, CameraModel, DoneMotion, DualPickPlace, MotionStatus, Observation, PickPlace
 from .backend import UR5Backend, _as_config
 from .calibration import require_calibration
 from .camera import Frame, Intrinsics
@@ -223,6 +223,9 @@ class SimulatedCellBackend(UR5Backend):
         motion = super().start(action)
         if isinstance(motion, DoneMotion):
             return motion  # refused before anything moved
+        if self.sim.rest_before_pick_place and isinstance(action, (PickPlace, DualPickPlace)):
+            self.sim.bring_to_rest()  # as the sim backend does (its docstring says why)
+        self.sim.monitor.begin_motion(self.sim.world.vertices())
         wrapped = _CellMotion(self, motion, self.sim.substeps_for(action))
         self._active = wrapped
         return wrapped
