@@ -285,7 +285,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         sim.reset(task)
         stored = None
         if references:
-            stored = _reference_path(references, tasks, index, category, target, backend)
+            stored = _reference_path(references, tasks, index, category, target, reference_settings(sim))
             if stored.exists():
                 from funnels.robots.sim.reference import remember
 
@@ -402,11 +402,11 @@ def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | No
     target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
     task = load_tasks(tasks)[index]
     category = task.category
-    stored = _reference_path(references, tasks, index, category, target, backend or {})
-    if stored.exists():
-        return
     sim = make_backend("sim", backend or {})
     try:
+        stored = _reference_path(references, tasks, index, category, target, reference_settings(sim))
+        if stored.exists():
+            return
         sim.reset(task)
         _save_reference(stored, reference_fold(sim, Target.model_validate(target).pose(), category))
     except Exception:  # noqa: BLE001 - the row that needs it reports the reason
@@ -415,12 +415,21 @@ def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | No
         sim.close()
 
 
+def reference_settings(sim: Any) -> dict[str, Any]:
+    """The backend settings a reference fold depends on: every one, defaults included (a
+    new default, such as the cloth at rest before a pick&place, makes new references),
+    the task seed aside."""
+    return {k: v for k, v in sim.config_kwargs().items() if k != "seed"}
+
+
 def _reference_path(references: str, tasks: str, index: int, category: str, target: dict[str, float],
-                    backend: dict[str, Any]) -> Path:
+                    settings: dict[str, Any]) -> Path:
     """Where task ``index``'s reference fold is kept: named by the task file's content (not
-    its path, so a copy of the file elsewhere finds the same references), target and backend."""
+    its path, so a copy of the file elsewhere finds the same references), target and the
+    backend's :func:`reference_settings`. (A change to the fold code itself is not seen:
+    start a new folder.)"""
     content = hashlib.sha1(Path(tasks).read_bytes()).hexdigest()
-    tag = hashlib.sha1(json.dumps([content, target, backend], sort_keys=True).encode()).hexdigest()[:10]
+    tag = hashlib.sha1(json.dumps([content, target, settings], sort_keys=True, default=repr).encode()).hexdigest()[:10]
     return Path(references) / f"{index:03d}_{category}_{tag}.npy"
 
 

@@ -63,6 +63,22 @@ def test_reference_folds_are_found_by_task_file_content_not_path(tmp_path: Path)
     assert _reference_path("refs", str(tmp_path / "a" / "t.npz"), 3, "shirt", {**target, "x": 0.1}, {}) != here
 
 
+def test_reference_folds_are_named_by_every_backend_setting() -> None:
+    """A setting given at its default finds the same references as none given; another
+    value, or a new default, does not (stored references were reused after a sim change)."""
+    from funnels.robots.sim.backend import SimBackend
+    from funnels.skills.evaluate import reference_settings
+
+    backends = [SimBackend(), SimBackend(pick_place_substeps=2, seed=5), SimBackend(rest_before_pick_place=False)]
+    try:
+        plain, explicit, other = (reference_settings(b) for b in backends)
+    finally:
+        for b in backends:
+            b.close()
+    assert plain == explicit and plain != other
+    assert plain["rest_before_pick_place"] is True
+
+
 def test_the_funnel_row_runs_what_fold_shirt_runs() -> None:
     """The table's funnel row is an inline copy of trees/subtrees/funnel_keypoints.yaml (with
     the evaluation's policy, steps and detector): with its defaults, the same nodes."""
