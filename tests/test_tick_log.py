@@ -306,8 +306,13 @@ def test_close_is_idempotent_and_logs_the_summary(full_run) -> None:
 
 # --------------------------------------------------------------------------- reliability
 CRASHING_RUN = textwrap.dedent("""
+    import signal
     import sys
     from tests._ticklog_helpers import run, synthetic_frame, wide_tree
+
+    # Ctrl-C as in a terminal, even when pytest was started as a background job (which
+    # ignores SIGINT, and a child inherits that).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     from funnels.behaviours.tick_log import TickLog
 
     mode, path = sys.argv[1], sys.argv[2]
