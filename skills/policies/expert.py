@@ -144,9 +144,8 @@ class ExpertPolicy:
             if reason is None:
                 return fling
             tried.append(fling)
-        if not tried:
-            raise ValueError(f"no two visible grasp points near the garment's top corners lie "
-                             f"{self.min_grasp_separation * 100:.0f} cm apart")
+        if not tried:  # no candidate at all: the first one's own error says why
+            return self.aligned_fling(verts, canonical, target, obs, visible, len(refused))
         if "pick_place" in primitives:  # every fling out of reach: bring the garment closer
             self.last_info = {"primitive": "pick_place", "iou": mask_iou, "why": "recentre"}
             return self.recentre(verts, target, visible)
