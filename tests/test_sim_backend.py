@@ -354,6 +354,43 @@ def test_a_prefetched_reference_comes_from_the_second_process(monkeypatch) -> No
         b.close()
 
 
+def test_a_reference_from_a_fresh_process_is_kept_on_disk_for_the_same_code(monkeypatch, tmp_path) -> None:
+    """The prefetch child stores what it computed; the next run of the same task loads it
+    and starts no child; other code (or an unreadable file) computes it again."""
+    from funnels.robots.sim import reference
+
+    monkeypatch.setenv("FUNNELS_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(reference, "_REFERENCES", {})
+    b = SimBackend(image_size=64, generation=CHEAP)
+    target = Pose2D(0.05, 0.0, 0.0)
+    try:
+        b.reset(make_task("shirt", "canonical", 0, 0, world=b.world))
+        b.prefetch_reference(target, "settled", _settle_only)
+        (pending,) = b.pending_references.values()
+        assert pending.process.wait(timeout=120) == 0
+        first = b.reference_configuration(target, lambda obs, i: None, key="settled")
+        (stored,) = (tmp_path / "references").glob("*.npy")
+        np.testing.assert_array_equal(np.load(stored), first)
+
+        reference._REFERENCES.clear()  # a new run: only the disk remembers
+        b.prefetch_reference(target, "settled", _settle_only)
+        assert not b.pending_references  # loaded, no child started
+        np.testing.assert_array_equal(b.reference_configuration(target, lambda obs, i: None, key="settled"), first)
+
+        reference._REFERENCES.clear()
+        with monkeypatch.context() as m:
+            m.setattr(reference, "code_version", lambda: "other code")
+            b.prefetch_reference(target, "settled", _settle_only)
+            assert len(b.pending_references) == 1  # not this code's: computed again
+            b._cancel_prefetches()
+        stored.write_bytes(b"not an array")
+        assert not reference._load_stored(reference._cache_key(b, target, "settled"))
+        monkeypatch.setenv("FUNNELS_CACHE_DIR", "")  # empty: no store at all
+        assert reference.stored_path(reference._cache_key(b, target, "settled")) is None
+    finally:
+        b.close()
+
+
 def test_monitor_flags_non_finite_and_off_table(backend: SimBackend) -> None:
     backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
     mon = ClothMonitor(backend)

@@ -5,10 +5,16 @@ same heuristic applied to the canonical garment at the target pose, in the simul
 :func:`reference_configuration` does that in the running world: it sets the settled
 canonical garment at the target, runs the actions a step function plans (from the true
 keypoints) to completion, reads the vertices, and puts the world back as it was.
+
+A reference computed in a fresh process (the prefetch child) is also kept on disk, in
+:func:`store_dir`, named by its cache key and by the code that computes it (every source
+file of the sim, skills and perception packages, and the pybullet and numpy versions), so
+the next run of the same task reuses it and a code change never does.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import pickle
@@ -16,6 +22,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Hashable
 
 import numpy as np
@@ -59,6 +66,8 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
     cache_key = None if key is None else _cache_key(backend, target, key)
     if cache_key in backend.pending_references:
         _collect(backend, cache_key)
+    if cache_key is not None and cache_key not in _REFERENCES:
+        _load_stored(cache_key)
     if cache_key in _REFERENCES:
         return _REFERENCES[cache_key].copy()
     saved_vertices = world.vertices().copy()
@@ -115,6 +124,69 @@ def _keep(cache_key: tuple, vertices: np.ndarray) -> None:
     _REFERENCES[cache_key] = vertices.copy()
 
 
+# ------------------------------------------------------------------------ on disk
+def store_dir() -> Path | None:
+    """Where references computed in a fresh process are kept: ``$FUNNELS_CACHE_DIR/references``
+    (an empty FUNNELS_CACHE_DIR turns the store off), else ``$XDG_CACHE_HOME/funnels/references``,
+    else ``~/.cache/funnels/references``."""
+    root = os.environ.get("FUNNELS_CACHE_DIR")
+    if root is None:
+        root = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "funnels")
+    return Path(root) / "references" if root else None
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """A digest of everything a reference's vertices depend on besides its cache key."""
+    import pybullet
+
+    digest = hashlib.sha1(f"numpy {np.__version__} pybullet {pybullet.getAPIVersion()}".encode())
+    package = Path(__file__).resolve().parents[2]
+    for folder in ("robots", "skills", "perception"):
+        for path in sorted((package / folder).rglob("*.py")):
+            digest.update(path.relative_to(package).as_posix().encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def stored_path(cache_key: tuple) -> Path | None:
+    folder = store_dir()
+    if folder is None:
+        return None
+    return folder / f"{hashlib.sha1((repr(cache_key) + code_version()).encode()).hexdigest()}.npy"
+
+
+def _load_stored(cache_key: tuple) -> bool:
+    """Put the stored reference for ``cache_key`` in this process's cache; False when there
+    is none (or it cannot be read: it is then recomputed, and rewritten)."""
+    path = stored_path(cache_key)
+    if path is None or not path.exists():
+        return False
+    try:
+        vertices = np.load(path, allow_pickle=False)
+    except (OSError, ValueError):
+        return False
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.isfinite(vertices).all():
+        return False
+    _keep(cache_key, np.asarray(vertices, dtype=np.float64))
+    return True
+
+
+def _store(cache_key: tuple, vertices: np.ndarray) -> None:
+    """Keep a reference on disk, whole or not at all; a store that cannot be written (a
+    read-only home, a full disk) only costs the next run the time to recompute it."""
+    path = stored_path(cache_key)
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")
+        np.save(tmp, vertices)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
 # ------------------------------------------------------------------------ prefetching
 # A reference needs only the task, and the run's own motions keep one core busy: it can be
 # computed in a second process while the tree runs. A plain subprocess (not
@@ -163,7 +235,7 @@ def prefetch(backend: "SimBackend", target: Pose2D, key: Hashable, job: Job) -> 
     call for the same target and key waits for it instead of simulating here; if the
     child fails, it simulates here as before."""
     cache_key = _cache_key(backend, target, key)
-    if cache_key in _REFERENCES or cache_key in backend.pending_references:
+    if cache_key in _REFERENCES or cache_key in backend.pending_references or _load_stored(cache_key):
         return
     backend.pending_references[cache_key] = Prefetch((backend.config_kwargs(), backend.task, target, key, job))
 
@@ -183,8 +255,10 @@ def _child(folder: str) -> int:
     try:
         sim.reset(task)
         job(sim)
+        reference = _REFERENCES[_cache_key(sim, target, key)]
+        _store(_cache_key(sim, target, key), reference)  # computed in a fresh process: repeatable
         tmp = os.path.join(folder, "reference.tmp.npy")
-        np.save(tmp, _REFERENCES[_cache_key(sim, target, key)])
+        np.save(tmp, reference)
         os.replace(tmp, os.path.join(folder, "reference.npy"))  # whole, or not at all
         return 0
     finally:
