@@ -253,6 +253,26 @@ def test_each_kind_of_bad_path_is_refused_with_its_reason(sim, action, reason: s
     assert not any(moves(d) for d in b.drivers.values())
 
 
+def test_check_says_what_start_would_refuse_and_moves_nothing(sim, monkeypatch) -> None:
+    """The expert's dry run on the real-robot backend: the reason start would give, nothing
+    sent; a feasible action's solution is reused by its start (one IK solve for both)."""
+    b, clock, _ = sim
+    far = PickPlace(pick=(0.0, 0.95, 0.01), place=(0.0, 0.0, 0.01))
+    reason = b.check(far)
+    assert reason and reason == b.start(far).reason
+    solves = []
+    real = b.kin.solve
+    monkeypatch.setattr(b.kin, "solve", lambda *a, **k: (solves.append(1), real(*a, **k))[1])
+    assert b.check(FOLD) is None and solves == [1]
+    assert not any(moves(d) for d in b.drivers.values()) and b._active is None
+    m = b.start(FOLD)
+    assert solves == [1] and run(m, clock) is MotionStatus.SUCCESS, m.reason
+    assert b.check(FOLD) is None and solves == [1, 1]  # the arms moved: solved again
+    b.drivers["right"].p = b.drivers["right"].p + np.array([0.0, 0.0, 0.03])
+    assert "right controller's TCP is 3.0 cm" in b.check(Home())
+    assert "arms.right.tcp_offset" in b.check(Home())  # the field to look at, by name
+
+
 def test_workspace_box_from_the_config_is_enforced(tmp_path: Path) -> None:
     clock = FakeClock()
     cfg = calibrated_config(tmp_path, edit=lambda d: d["workspace"].update(max=[0.9, 0.8, 0.5]))

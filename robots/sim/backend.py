@@ -153,7 +153,7 @@ class SimBackend:
             self.world.step()
             fault = self.monitor.after_step(self.world.vertices())
             if fault:
-                self._restore_last_good()
+                self.restore_last_good()
                 break
             if self.monitor.settled:
                 break
@@ -400,13 +400,16 @@ class SimBackend:
 
     def bring_to_rest(self) -> None:
         """The cloth where it lies, in a rebuilt world: zero velocities, no contact history."""
-        self.world.load(self.garment, self.world.vertices(), self.task.scene if self.task else "table")
-        self.monitor.reset(self.world.vertices(), settled=True)
+        self._reload(self.world.vertices(), settled=True)
 
-    def _restore_last_good(self) -> None:
-        good = self.monitor.last_good
-        self.world.load(self.garment, good, self.task.scene if self.task else "table")
-        self.monitor.reset(self.world.vertices(), settled=False)
+    def restore_last_good(self) -> None:
+        """After a cloth fault: the last state the fault monitor passed, in a rebuilt world
+        (still moving as far as the monitor knows, so the next steps let it settle)."""
+        self._reload(self.monitor.last_good, settled=False)
+
+    def _reload(self, positions: np.ndarray, settled: bool) -> None:
+        self.world.load(self.garment, positions, self.task.scene if self.task else "table")
+        self.monitor.reset(self.world.vertices(), settled=settled)
 
     def _vertex_colors(self) -> np.ndarray:
         g = self.garment

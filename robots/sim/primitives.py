@@ -257,7 +257,7 @@ class SimMotion:
             if (fault and fault.blew_up and self._released()
                     and len(self.recovered) < b.fault_limits.recoveries_after_release):
                 self.recovered.append(f"{fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)})")
-                b._restore_last_good()
+                b.restore_last_good()
             elif fault:
                 self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
                            "restored the last good state", restore=True)
@@ -301,7 +301,7 @@ class SimMotion:
         self.status = MotionStatus.FAILURE
         self.reason = reason
         if restore:
-            self.b._restore_last_good()
+            self.b.restore_last_good()
         self.b._motion_ended(self)
 
     def info(self) -> dict[str, Any]:

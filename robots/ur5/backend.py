@@ -588,6 +588,7 @@ class UR5Backend:
         self.log = log
         self._closed = False
         self._active: Any = None
+        self._prepared: tuple | None = None  # the last (action and joints, _prepare result)
         self._logged_bases = False
         self._last_poll = 0.0
         self._prompt = prompt
@@ -720,13 +721,36 @@ class UR5Backend:
             self.stop_all()
             raise
 
-    def _start(self, action: Action) -> Any:
-        from funnels.robots.plans import plan_action
+    def check(self, action: Action) -> str | None:
+        """Why :meth:`start` would refuse ``action`` now (None: it would start). The same
+        checks (arm states, reach, plan, IK, joint limits), nothing moves; the solution is
+        kept for a ``start`` of the same action from the same joints."""
+        if self._closed:
+            return "the UR5 backend is closed"
+        prepared = self._prepare(action)
+        return prepared if isinstance(prepared, str) else None
 
+    def _start(self, action: Action) -> Any:
         if self._closed:
             return DoneMotion(MotionStatus.FAILURE, "the UR5 backend is closed")
         if self._active is not None:
             return DoneMotion(MotionStatus.FAILURE, f"refused {type(action).__name__}: another motion is running")
+        prepared = self._prepare(action)
+        if isinstance(prepared, str):
+            return DoneMotion(MotionStatus.FAILURE, prepared)
+        plan, times, q, steps = prepared
+        if self.dry_run:
+            motion: Any = DryRunMotion(self, steps, times, q, type(action).__name__)
+        else:
+            motion = UR5Motion(self, steps, type(action).__name__)
+        self._active = motion
+        self.last_plan = plan
+        self.last_steps = steps
+        return motion
+
+    def _prepare(self, action: Action) -> tuple[Any, np.ndarray, Any, list[Step]] | str:
+        """(plan, sample times, joint path, controller steps) from the arms' joints now, or
+        why ``action`` is refused."""
         what = type(action).__name__
         if self.dry_run:
             q_start = {a: q.copy() for a, q in self._dry_q.items()}
@@ -734,42 +758,46 @@ class UR5Backend:
             states = self._states()
             for arm, st in states.items():
                 if not st.ok:
-                    return DoneMotion(MotionStatus.FAILURE, f"refused {what}: {arm} arm: {st.problem()}")
+                    return f"refused {what}: {arm} arm: {st.problem()}"
                 err = self.model_error(arm, st)
                 if err > self.cfg.motion.max_model_error_m:
-                    return DoneMotion(MotionStatus.FAILURE, (
+                    return (
                         f"refused {what}: the {arm} controller's TCP is {err * 100:.1f} cm from where the model puts "
-                        "it (check arms.{arm}.tcp_offset and the TCP set on the pendant, and the calibration)"
-                    ))
+                        f"it (check arms.{arm}.tcp_offset and the TCP set on the pendant, and the calibration)"
+                    )
             q_start = {a: s.q for a, s in states.items()}
+        # A check and the start that follows it read the same joints (exactly, on the
+        # dry run and the simulated cell): one IK solve serves both.
+        stamp = (action, tuple(np.asarray(q_start[a], float).round(6).tobytes() for a in ARMS))
+        if self._prepared is not None and self._prepared[0] == stamp:
+            return self._prepared[1]
+        prepared = self._plan_and_solve(action, what, q_start)
+        self._prepared = (stamp, prepared)
+        return prepared
+
+    def _plan_and_solve(self, action: Action, what: str,
+                        q_start: Mapping[str, np.ndarray]) -> tuple[Any, np.ndarray, Any, list[Step]] | str:
+        from funnels.robots.plans import plan_action
+
         start = {a: self.kin.arms[a].fk(q_start[a])[0] for a in ARMS}
         arm, reason = self._choose_arm(action)
         if reason:
-            return DoneMotion(MotionStatus.FAILURE, f"refused {what}: {reason}")
+            return f"refused {what}: {reason}"
         try:
             plan = plan_action(action, start, self.kin.home_positions(), self.plan_config, arm=arm)
         except (TypeError, ValueError) as exc:
-            return DoneMotion(MotionStatus.FAILURE, f"refused {what}: {exc}")
+            return f"refused {what}: {exc}"
         for ev in plan.events:
             if getattr(self.cfg.arms, ev.arm).gripper.type == "none":
-                return DoneMotion(MotionStatus.FAILURE, (
-                    f"refused {what}: the plan uses the {ev.arm} gripper, which the config says is none"
-                ))
+                return f"refused {what}: the plan uses the {ev.arm} gripper, which the config says is none"
         times, paths = plan.sample(self.cfg.motion.check_dt)
         q, reason = self.kin.solve(times, paths, q_start)
         if reason:
-            return DoneMotion(MotionStatus.FAILURE, f"refused {what}: {reason}; nothing moved")
+            return f"refused {what}: {reason}; nothing moved"
         gt = {a: _gripper_time(getattr(self.cfg.arms, a).gripper) for a in ARMS}
         steps = compile_plan(plan, times, q, self.models, self.cfg.limits.limits(),
                              blend_radius=self.cfg.motion.blend_radius, gripper_times=gt)
-        if self.dry_run:
-            motion: Any = DryRunMotion(self, steps, times, q, what)
-        else:
-            motion = UR5Motion(self, steps, what)
-        self._active = motion
-        self.last_plan = plan
-        self.last_steps = steps
-        return motion
+        return plan, times, q, steps
 
     def _choose_arm(self, action: Action) -> tuple[str | None, str]:
         if isinstance(action, PickPlace) and action.arm == "auto":

@@ -211,7 +211,7 @@ class SimulatedCellBackend(UR5Backend):
                 fault = sim.monitor.after_step(world.vertices())
                 if fault:
                     world.release_all()
-                    sim._restore_last_good()
+                    sim.restore_last_good()
                     return fault
         if self.log is not None and sim.garment is not None and hasattr(self.log, "mesh3d"):
             self.log.mesh3d("world/cloth", world.vertices(), sim.garment.triangles,
