@@ -37,10 +37,18 @@ REFERENCE_LIFT = 0.12
 """The reference fold's lift: the fold skills' default (FoldParams.lift)."""
 
 
-def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: float = REFERENCE_LIFT) -> np.ndarray:
+def reference_key(garment: str, lift: float, flipped: bool = False) -> tuple:
+    """The cache key of a reference fold (the prefetch, the stored files and the measure
+    must all name it alike)."""
+    return (garment, lift, "flipped") if flipped else (garment, lift)
+
+
+def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: float = REFERENCE_LIFT,
+                   flipped: bool = False) -> np.ndarray:
     """The ground-truth folded configuration: ``garment``'s fold sequence applied, by the
     simulator, to the canonical garment at ``target`` (kept per process, see
-    :func:`funnels.robots.sim.reference.reference_configuration`).
+    :func:`funnels.robots.sim.reference.reference_configuration`); with ``flipped``, to the
+    canonical garment turned over (a funnel may leave it so, and its fold differs).
 
     pybullet blows up on some four-layer folds (docs/sim.md); a blow-up says nothing about
     the fold, so the reference is redone with another lift.
@@ -54,10 +62,21 @@ def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: f
             return plans[i](o.truth["keypoints"], attempt) if i < len(plans) else None
 
         try:
-            return backend.reference_configuration(target, step, key=(garment, lift))
+            return backend.reference_configuration(target, step, key=reference_key(garment, lift, flipped),
+                                                   flipped=flipped)
         except RuntimeError as exc:
             errors.append(f"lift {attempt:.2f}: {exc}")
-    raise SkillError("the reference fold failed: " + "; ".join(errors))
+    side = " of the flipped garment" if flipped else ""
+    raise SkillError(f"the reference fold{side} failed: " + "; ".join(errors))
+
+
+def reference_folds(backend: Any, target: Pose2D, garment: str = "shirt", lift: float = REFERENCE_LIFT) -> None:
+    """Both reference folds, front side up first (what most folds need), then flipped over."""
+    for flipped in (False, True):
+        try:
+            reference_fold(backend, target, garment, lift, flipped=flipped)
+        except SkillError:  # the measure that needs it computes it again and reports why
+            pass
 
 
 class ResetParams(BaseModel):
@@ -94,15 +113,24 @@ class MeasureFoldParams(BaseModel):
     garment: Literal["shirt", "pants"] = Field("shirt", description="which fold sequence was applied")
     threshold: float = Field(FOLD_SUCCESS_THRESHOLD, gt=0, description="R_unf under which the fold succeeded")
     lift: float = Field(REFERENCE_LIFT, gt=0, description="lift of the reference fold (as the fold skills')")
-    result: str = Output("{fold}", description="{success, r_unf, r_ca, threshold}")
+    flipped_reference: bool = Field(True, description="a fold that lies flipped over is measured against the "
+                                                      "fold of the flipped canonical garment")
+    result: str = Output("{fold}", description="{success, r_unf, r_ca, threshold, flipped}")
 
 
 @register("measure_fold", params=MeasureFoldParams)
 class MeasureFold(FunnelsBehaviour):
     """Fold success: R_unf against the simulator's reference fold, under a threshold.
 
-    On a backend that can (the sim), the reference fold is computed in a second process
-    as soon as the garment is reset, so it is ready, or nearly, when the fold ends.
+    A garment the funnel left flipped over (back side up: the reward takes it as
+    canonical) folds into a different configuration from the front-up fold, layers stacked
+    the other way round (docs/sim.md: +0.03 R_unf against the front-up reference). So a
+    fold that lies flipped (the front-up reference's mirror fits it better than the
+    reference itself) is measured against the fold of the flipped canonical garment.
+
+    On a backend that can (the sim), both reference folds are computed in a second process
+    as soon as the garment is reset, front up first, so they are ready, or nearly, when
+    the fold ends.
     """
 
     def on_setup(self) -> None:
@@ -111,10 +139,12 @@ class MeasureFold(FunnelsBehaviour):
 
     def _prefetch(self) -> None:
         p: MeasureFoldParams = self.params  # type: ignore[assignment]
-        try:  # the key is reference_fold's own cache key: (garment, lift)
+        try:  # the keys are reference_fold's own cache keys
             target = Target.model_validate(self.read("target")).pose()
-            self.backend.prefetch_reference(target, (p.garment, p.lift),
-                                            partial(reference_fold, target=target, garment=p.garment, lift=p.lift))
+            keys = [reference_key(p.garment, p.lift, flipped) for flipped in (False, True)[:1 + p.flipped_reference]]
+            self.backend.prefetch_reference(target, keys, partial(reference_folds if p.flipped_reference else
+                                                                  reference_fold, target=target, garment=p.garment,
+                                                                  lift=p.lift))
         except Exception:  # noqa: BLE001 - a speed-up only (target not known yet, no child): measured in place
             return
 
@@ -130,13 +160,25 @@ class MeasureFold(FunnelsBehaviour):
         canonical = canonical_from_goal(truth["goal_vertices"], Pose2D(*truth["goal_pose"]))
         scale = canonical_scale(canonical)
         verts = np.asarray(truth["vertices"])
-        # A fold of the mirrored (flipped-over) garment is as good: take the better one.
-        candidates = [reference, mirrored_goal(reference, mirror_index=truth.get("mirror_index"))]
-        r_unf = min(float(np.linalg.norm(verts[:, :2] - c[:, :2], axis=1).mean()) / scale for c in candidates)
+        mirror_index = truth.get("mirror_index")
+
+        def unfolded(ref: np.ndarray) -> tuple[float, float]:  # R_unf as it is, and of the mirror
+            return tuple(float(np.linalg.norm(verts[:, :2] - c[:, :2], axis=1).mean()) / scale
+                         for c in (ref, mirrored_goal(ref, mirror_index=mirror_index)))
+
+        # Which way up the garment lies, by the front-up reference alone; then one
+        # reference, and the mirror counts as well as the reference itself.
+        as_is, mirrored = unfolded(reference)
+        flipped = mirrored < as_is
+        if flipped and p.flipped_reference:
+            reference = reference_fold(self.backend, target, p.garment, p.lift, flipped=True)
+            as_is, mirrored = unfolded(reference)
+        r_unf = min(as_is, mirrored)
         # The paper also reports success by R_CA (the fold's shape after the best rigid fit).
-        r_ca = float(rewards(verts, reference, canonical=canonical, mirror_index=truth.get("mirror_index")).r_ca)
+        r_ca = float(rewards(verts, reference, canonical=canonical, mirror_index=mirror_index).r_ca)
         success = r_unf <= p.threshold
-        self.write("result", {"success": bool(success), "r_unf": r_unf, "r_ca": r_ca, "threshold": p.threshold})
+        self.write("result", {"success": bool(success), "r_unf": r_unf, "r_ca": r_ca, "threshold": p.threshold,
+                              "flipped": bool(flipped)})
         self.log.scalar("metrics/fold_r_unf", r_unf)
         self.log.scalar("metrics/fold_r_ca", r_ca)
         self.feedback_message = (f"fold {'succeeded' if success else 'failed'}: R_unf {r_unf:.3f} "

@@ -220,6 +220,7 @@ class FoldResult:
     success: bool = False  # by R_unf, as measure_fold decides
     r_unf: float = math.nan
     r_ca: float = math.nan
+    flipped: bool = False  # the fold lay flipped over, measured against the flipped reference
     iou: float = math.nan  # of the garment when the fold began
     steps: int = 0  # unfolding actions taken
     fold_error: str = ""  # why the fold skills refused or failed ("" when they ran)
@@ -240,14 +241,14 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     the keypoints are found; the other rows detect keypoints wherever their start left
     the garment.
 
-    The reference fold is computed first, on the fresh backend: pybullet's results depend
-    on what ran before in the process, so a reference made after the row's own actions
-    would differ from row to row (in a fresh process it is the same every time).
+    The reference folds (front side up, and flipped over for a fold that ends so) are
+    computed first, on the fresh backend: pybullet's results depend on what ran before in
+    the process, so a reference made after the row's own actions would differ from row to
+    row (in a fresh process it is the same every time).
     """
     from funnels.behaviours import runner
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.base import make_backend
-    from funnels.skills.episode import REFERENCE_LIFT, reference_fold
     from funnels.skills.canonicalize import Target
     from funnels.skills.measure import measure
     import py_trees
@@ -283,16 +284,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     try:
         trees = {name: _load_text(text, name) for name, text in texts.items()}
         sim.reset(task)
-        stored = None
-        if references:
-            stored = _reference_path(references, tasks, index, category, target, reference_settings(sim))
-            if stored.exists():
-                from funnels.robots.sim.reference import remember
-
-                remember(sim, pose, (category, REFERENCE_LIFT), np.load(stored))
-        reference = reference_fold(sim, pose, category)
-        if stored is not None and not stored.exists():
-            _save_reference(stored, reference)
+        reference = _task_references(sim, tasks, index, target, references)
         if images:  # the reference fold, as the camera would see it (the row resets the garment)
             sim.world.set_vertices(reference)
             _save_image(Path(images) / f"{index:03d}_reference.png", sim.observe().rgb)
@@ -318,7 +310,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
             raise RuntimeError(measured.reason)
         fold = py_trees.blackboard.Blackboard.storage["/fold"]
         result.success = bool(fold["success"]) and not result.fold_error  # as the tree: it stops there
-        result.r_unf, result.r_ca = fold["r_unf"], fold["r_ca"]
+        result.r_unf, result.r_ca, result.flipped = fold["r_unf"], fold["r_ca"], bool(fold.get("flipped"))
         if images:
             _save_images(Path(images), result, before.rgb, sim.observe().rgb)
     except Exception as exc:  # one broken episode must not end the evaluation
@@ -392,27 +384,42 @@ def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = F
 
 def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | None = None,
                          target: dict[str, float] | None = None, references: str) -> None:
-    """Compute task ``index``'s reference fold in this (fresh) process and keep it in
+    """Compute task ``index``'s reference folds in this (fresh) process and keep them in
     ``references`` for the rows; a reference that blows up is left for the rows to report."""
     from funnels.robots.base import make_backend
     from funnels.robots.sim.tasks import load_tasks
-    from funnels.skills.canonicalize import Target
-    from funnels.skills.episode import reference_fold
 
-    target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
-    task = load_tasks(tasks)[index]
-    category = task.category
     sim = make_backend("sim", backend or {})
     try:
-        stored = _reference_path(references, tasks, index, category, target, reference_settings(sim))
-        if stored.exists():
-            return
-        sim.reset(task)
-        _save_reference(stored, reference_fold(sim, Target.model_validate(target).pose(), category))
+        sim.reset(load_tasks(tasks)[index])
+        _task_references(sim, tasks, index, target or {"x": 0.0, "y": 0.0, "theta": 0.0}, references)
     except Exception:  # noqa: BLE001 - the row that needs it reports the reason
         pass
     finally:
         sim.close()
+
+
+def _task_references(sim: Any, tasks: str, index: int, target: dict[str, float],
+                     references: str | None) -> np.ndarray:
+    """Task ``index``'s two reference folds (front up, flipped over) in ``sim``'s cache,
+    from ``references`` where stored there, else computed now (and stored); returns the
+    front-up one."""
+    from funnels.robots.sim.reference import remember
+    from funnels.skills.canonicalize import Target
+    from funnels.skills.episode import REFERENCE_LIFT, reference_fold, reference_key
+
+    category, pose = sim.task.category, Target.model_validate(target).pose()
+    folds = []
+    for flipped in (False, True):
+        stored = None
+        if references:
+            stored = _reference_path(references, tasks, index, category, target, reference_settings(sim), flipped)
+            if stored.exists():
+                remember(sim, pose, reference_key(category, REFERENCE_LIFT, flipped), np.load(stored))
+        folds.append(reference_fold(sim, pose, category, flipped=flipped))
+        if stored is not None and not stored.exists():
+            _save_reference(stored, folds[-1])
+    return folds[0]
 
 
 def reference_settings(sim: Any) -> dict[str, Any]:
@@ -423,14 +430,14 @@ def reference_settings(sim: Any) -> dict[str, Any]:
 
 
 def _reference_path(references: str, tasks: str, index: int, category: str, target: dict[str, float],
-                    settings: dict[str, Any]) -> Path:
+                    settings: dict[str, Any], flipped: bool = False) -> Path:
     """Where task ``index``'s reference fold is kept: named by the task file's content (not
     its path, so a copy of the file elsewhere finds the same references), target and the
     backend's :func:`reference_settings`. (A change to the fold code itself is not seen:
     start a new folder.)"""
     content = hashlib.sha1(Path(tasks).read_bytes()).hexdigest()
     tag = hashlib.sha1(json.dumps([content, target, settings], sort_keys=True, default=repr).encode()).hexdigest()[:10]
-    return Path(references) / f"{index:03d}_{category}_{tag}.npy"
+    return Path(references) / f"{index:03d}_{category}{'_flipped' if flipped else ''}_{tag}.npy"
 
 
 def _save_reference(stored: Path, reference: np.ndarray) -> None:
@@ -527,7 +534,7 @@ def format_fold_table(summary: dict[str, dict[str, float]]) -> str:
 def read_fold_results(path: Path) -> list[FoldResult]:
     """The rows :func:`write_fold_results` wrote (to re-summarise under another threshold)."""
     kinds = {"index": int, "steps": int, "success": lambda v: v == "True", "r_unf": float, "r_ca": float,
-             "iou": float, "wall": float}
+             "iou": float, "wall": float, "flipped": lambda v: v == "True"}
     with Path(path).open(newline="") as fh:
         return [FoldResult(**{k: kinds.get(k, str)(v) for k, v in row.items()}) for row in csv.DictReader(fh)]
 

@@ -79,6 +79,58 @@ def test_reference_folds_are_named_by_every_backend_setting() -> None:
     assert plain["rest_before_pick_place"] is True
 
 
+def test_a_fold_lying_flipped_over_is_measured_against_the_flipped_reference(monkeypatch) -> None:
+    """A shirt funnelled back side up folds differently (docs/sim.md): measure_fold tells
+    which way up the garment lies by the front-up reference (its mirror fits better) and
+    then measures against the fold of the flipped canonical garment."""
+    import numpy as np
+    import py_trees
+
+    from funnels.behaviours import runner
+    from funnels.behaviours.tick_log import NullLog
+    from funnels.robots.sim.backend import SimBackend
+    from funnels.robots.sim.reference import flipped_over
+    from funnels.robots.sim.tasks import make_task, place
+    from funnels.skills import episode
+    from funnels.skills.evaluate import MEASURE_TREE, _load_text
+
+    sim = SimBackend(image_size=64)
+    try:
+        sim.reset(make_task("shirt", "canonical", 0, 0, world=sim.world))
+        goal = sim.task.goal_canonical
+        front_up = place(goal, (0.0, 0.0, 0.0))
+        back_up = place(flipped_over(goal), (0.0, 0.0, 0.0))
+        # Stand-in references: the flipped one 5 cm off, so which one was used shows.
+        asked = []
+
+        def fake_reference(backend, target, garment="shirt", lift=0.12, flipped=False):
+            asked.append(flipped)
+            return back_up + [0.0, 0.05, 0.0] if flipped else front_up
+
+        monkeypatch.setattr(episode, "reference_fold", fake_reference)
+        scale = episode.canonical_scale(goal)
+
+        def measured(vertices, **params):
+            sim.world.set_vertices(vertices)
+            text = MEASURE_TREE.format(target='{"x": 0, "y": 0, "theta": 0}', category="shirt")
+            if params:
+                text = text.replace('result: "{fold}"', 'result: "{fold}", flipped_reference: false')
+            assert runner.run(_load_text(text, "measure"), sim, NullLog()).status == "SUCCESS"
+            return py_trees.blackboard.Blackboard.storage["/fold"]
+
+        fold = measured(front_up)
+        assert not fold["flipped"] and fold["r_unf"] < 1e-6 and asked == [False]
+        asked.clear()
+        fold = measured(back_up)
+        assert fold["flipped"] and asked == [False, True]
+        assert fold["r_unf"] == pytest.approx(0.05 / scale, rel=1e-3)  # against the flipped reference
+        asked.clear()
+        fold = measured(back_up, flipped_reference=False)
+        assert fold["flipped"] and asked == [False] and fold["r_unf"] < 0.01  # the mirror of the front-up one
+    finally:
+        sim.close()
+
+
 def test_the_funnel_row_runs_what_fold_shirt_runs() -> None:
     """The table's funnel row is an inline copy of trees/subtrees/funnel_keypoints.yaml (with
     the evaluation's policy, steps and detector): with its defaults, the same nodes."""

@@ -354,6 +354,55 @@ def test_a_prefetched_reference_comes_from_the_second_process(monkeypatch) -> No
         b.close()
 
 
+def _front_and_back(sim: SimBackend) -> None:
+    """A reference job that makes two: the canonical garment settled front up, then flipped over."""
+    sim.reference_configuration(Pose2D(0.05, 0.0, 0.0), lambda obs, i: None, key="front")
+    sim.reference_configuration(Pose2D(0.05, 0.0, 0.0), lambda obs, i: None, key="back", flipped=True)
+
+
+def test_one_child_makes_several_references_and_hands_each_over_when_made(monkeypatch) -> None:
+    """measure_fold prefetches the front-up and the flipped reference in one child; the
+    first is used while the second is still coming; one the run has is not made again."""
+    from funnels.robots.sim import reference
+    from funnels.robots.sim.tasks import place
+
+    monkeypatch.setenv("FUNNELS_CACHE_DIR", "")  # nothing from the disk: only the child
+    monkeypatch.setattr(reference, "_REFERENCES", {})
+    b = SimBackend(image_size=64, generation=CHEAP)
+    target = Pose2D(0.05, 0.0, 0.0)
+    try:
+        b.reset(make_task("shirt", "canonical", 0, 0, world=b.world))
+        b.prefetch_reference(target, ["front", "back"], _front_and_back)
+        pending = b.pending_references[reference._cache_key(b, target, "front")]
+        assert b.pending_references[reference._cache_key(b, target, "back")] is pending
+        front = b.reference_configuration(target, lambda obs, i: None, key="front")
+        assert pending.waiting == {reference._cache_key(b, target, "back")}  # the other still to come
+        back = b.reference_configuration(target, lambda obs, i: None, key="back", flipped=True)
+        assert pending.process.poll() is not None and not os.path.exists(pending.folder)
+        # The flipped one started from the garment turned over: each vertex near its mirror place.
+        turned = place(reference.flipped_over(b.task.goal_canonical), (target.x, target.y, target.theta))
+        near = np.linalg.norm(back[:, :2] - turned[:, :2], axis=1).mean()
+        assert near < 0.01 < np.linalg.norm(back[:, :2] - front[:, :2], axis=1).mean()
+
+        del reference._REFERENCES[reference._cache_key(b, target, "back")]
+        b.prefetch_reference(target, ["front", "back"], _front_and_back)
+        assert list(b.pending_references) == [reference._cache_key(b, target, "back")]  # front is known
+        again = b.reference_configuration(target, lambda obs, i: None, key="back", flipped=True)
+        np.testing.assert_array_equal(again, back)  # the same, from a fresh process
+    finally:
+        b.close()
+
+
+def test_the_canonical_garment_turned_over_twice_is_itself() -> None:
+    from funnels.robots.sim.reference import flipped_over
+
+    v = np.array([[0.1, 0.2, 0.004], [-0.05, 0.0, 0.012], [0.0, -0.1, 0.008]])
+    f = flipped_over(v)
+    np.testing.assert_allclose(f[:, 0], -v[:, 0])
+    np.testing.assert_allclose(f[:, 2], [0.016 - 0.004, 0.016 - 0.012, 0.016 - 0.008])  # layers swap heights
+    np.testing.assert_allclose(flipped_over(f), v)
+
+
 def test_a_reference_from_a_fresh_process_is_kept_on_disk_for_the_same_code(monkeypatch, tmp_path) -> None:
     """The prefetch child stores what it computed; the next run of the same task loads it
     and starts no child; other code (or an unreadable file) computes it again."""

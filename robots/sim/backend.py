@@ -306,11 +306,11 @@ class SimBackend:
             raise IndexError(f"{path} holds {len(tasks)} tasks; there is no task {index}")
         return tasks[index]
 
-    def reference_configuration(self, target: Any, step: Any, key: Any = None) -> np.ndarray:
+    def reference_configuration(self, target: Any, step: Any, key: Any = None, flipped: bool = False) -> np.ndarray:
         """Ground truth for downstream metrics: see :mod:`.reference` (privileged, sim only)."""
         from .reference import reference_configuration
 
-        return reference_configuration(self, target, step, key=key)
+        return reference_configuration(self, target, step, key=key, flipped=flipped)
 
     def close(self) -> None:
         self._cancel_running()
@@ -326,11 +326,11 @@ class SimBackend:
         """The keyword arguments this backend was built with (a copy builds an equal one)."""
         return dict(self._config)
 
-    def prefetch_reference(self, target: Any, key: Any, job: Any) -> None:
-        """Compute a reference configuration in a second process now (see reference.prefetch)."""
+    def prefetch_reference(self, target: Any, keys: Any, job: Any) -> None:
+        """Compute reference configurations in a second process now (see reference.prefetch)."""
         from .reference import prefetch
 
-        prefetch(self, target, key, job)
+        prefetch(self, target, keys, job)
 
     def on_reset(self, hook: Any) -> None:
         """Call ``hook()`` after every reset (a skill that can start work once the task is

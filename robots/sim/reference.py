@@ -22,6 +22,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Hashable
 
@@ -40,10 +41,11 @@ MAX_POLLS = 5000  # a motion is a few hundred polls; this only guards against a 
 # and pybullet's chaos would otherwise give each a slightly different one.
 _REFERENCES: dict[tuple, np.ndarray] = {}
 _MAX_REFERENCES = 64
+_CHILD_FOLDER: str | None = None  # set in a prefetch child: where its references go
 
 
 def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn, *, max_steps: int = 4,
-                            settle: float = 1.0, key: Hashable | None = None) -> np.ndarray:
+                            settle: float = 1.0, key: Hashable | None = None, flipped: bool = False) -> np.ndarray:
     """The vertices the actions of ``step`` leave the canonical garment in, at ``target``.
 
     Args:
@@ -54,6 +56,8 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
         settle: idle seconds after the last action, so the cloth comes to rest.
         key: names what ``step`` does (e.g. the fold and its lift); given, the result is
             kept and reused for the same garment instance, target and world config.
+        flipped: start from the canonical garment turned over (:func:`flipped_over`), as a
+            funnel may leave it; ``key`` must say so too.
 
     Raises:
         RuntimeError: when a planned action is refused or fails (the reason is given).
@@ -74,7 +78,8 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
     saved_clock, saved_q, saved_ee = backend._clock, dict(backend._q), dict(backend._ee)
     log, backend.log = backend.log, None  # the reference run is not part of the recording
     try:
-        world.load(backend.garment, place(task.goal_canonical, (target.x, target.y, target.theta)), task.scene)
+        start = flipped_over(task.goal_canonical) if flipped else task.goal_canonical
+        world.load(backend.garment, place(start, (target.x, target.y, target.theta)), task.scene)
         backend.monitor.reset(world.vertices(), settled=True)
         for i in range(max_steps):
             action = step(backend.observe(), i)
@@ -102,6 +107,18 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
         backend.log = log
 
 
+def flipped_over(canonical: np.ndarray) -> np.ndarray:
+    """The canonical garment (centred in its own frame) turned over about its body axis:
+    x mirrored and the layers' heights swapped, back side up. The reward counts it as
+    canonical; its fold is not the front-up fold mirrored (the layers stack the other way
+    round: docs/sim.md), so it has a reference of its own."""
+    v = np.array(canonical, dtype=np.float64)
+    out = v.copy()
+    out[:, 0] = -v[:, 0]
+    out[:, 2] = v[:, 2].max() + v[:, 2].min() - v[:, 2]
+    return out
+
+
 def remember(backend: "SimBackend", target: Pose2D, key: Hashable, vertices: np.ndarray) -> None:
     """Hand this process a reference computed elsewhere (e.g. by another worker, from disk)."""
     _keep(_cache_key(backend, target, key), np.asarray(vertices, dtype=np.float64))
@@ -122,6 +139,15 @@ def _keep(cache_key: tuple, vertices: np.ndarray) -> None:
     if len(_REFERENCES) >= _MAX_REFERENCES:
         _REFERENCES.pop(next(iter(_REFERENCES)))
     _REFERENCES[cache_key] = vertices.copy()
+    if _CHILD_FOLDER is not None:  # a prefetch child: hand each reference over as it is made
+        _store(cache_key, vertices)  # computed in a fresh process: repeatable
+        tmp = os.path.join(_CHILD_FOLDER, f"{_file_name(cache_key)}.tmp.npy")
+        np.save(tmp, vertices)
+        os.replace(tmp, os.path.join(_CHILD_FOLDER, f"{_file_name(cache_key)}.npy"))  # whole, or not at all
+
+
+def _file_name(cache_key: tuple) -> str:
+    return hashlib.sha1(repr(cache_key).encode()).hexdigest()
 
 
 # ------------------------------------------------------------------------ on disk
@@ -193,9 +219,10 @@ def _store(cache_key: tuple, vertices: np.ndarray) -> None:
 # multiprocessing): it never re-runs the caller's main module, and one that dies is a
 # return code, not a hang.
 class Prefetch:
-    """One reference being computed by a child process."""
+    """References being computed by one child process, handed over one by one."""
 
-    def __init__(self, args: tuple) -> None:
+    def __init__(self, args: tuple, cache_keys: list[tuple]) -> None:
+        self.waiting = set(cache_keys)
         self.folder = tempfile.mkdtemp(prefix="funnels_reference_")
         try:
             with open(os.path.join(self.folder, "job.pkl"), "wb") as f:
@@ -210,56 +237,65 @@ class Prefetch:
                                         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                         stderr=subprocess.DEVNULL, start_new_session=True)
 
-    def result(self) -> np.ndarray | None:
-        """Wait for it: the reference, or None when the child failed."""
+    def result(self, cache_key: tuple) -> np.ndarray | None:
+        """Wait for the reference of ``cache_key``: it, or None when the child ended without it."""
+        path = os.path.join(self.folder, f"{_file_name(cache_key)}.npy")
         try:
-            if self.process.wait() == 0:
-                return np.load(os.path.join(self.folder, "reference.npy"))
-            return None
+            while not os.path.exists(path) and self.process.poll() is None:
+                time.sleep(0.05)
+            return np.load(path) if os.path.exists(path) else None
         except BaseException:  # Ctrl-C while waiting: the child must not outlive the run
-            self.process.kill()
+            self.cancel()
             raise
         finally:
-            shutil.rmtree(self.folder, ignore_errors=True)
+            self.waiting.discard(cache_key)
+            if not self.waiting:
+                self.cancel()
 
     def cancel(self) -> None:
-        self.process.kill()
+        if self.process.poll() is None:
+            self.process.kill()
         self.process.wait()
         shutil.rmtree(self.folder, ignore_errors=True)
 
 
-def prefetch(backend: "SimBackend", target: Pose2D, key: Hashable, job: Job) -> None:
-    """Start ``job(fresh_backend)`` (which must leave the reference for ``target`` and ``key``
-    in that backend's cache, as :func:`reference_configuration` does) in a child process,
-    on a fresh backend with this one's config and task. The next reference_configuration
-    call for the same target and key waits for it instead of simulating here; if the
-    child fails, it simulates here as before."""
-    cache_key = _cache_key(backend, target, key)
-    if cache_key in _REFERENCES or cache_key in backend.pending_references or _load_stored(cache_key):
+def prefetch(backend: "SimBackend", target: Pose2D, keys: Hashable | list[Hashable], job: Job) -> None:
+    """Start ``job(fresh_backend)`` in a child process, on a fresh backend with this one's
+    config and task; the job must leave the reference for ``target`` and each of ``keys``
+    (one key, or a list) in that backend's cache, as :func:`reference_configuration` does.
+    The next reference_configuration call for the same target and a key waits for that
+    reference (each is handed over as soon as it is made) instead of simulating here; if
+    the child fails, it simulates here as before. References this process already has
+    are given to the child, which does not make them again."""
+    cache_keys = [_cache_key(backend, target, k) for k in (keys if isinstance(keys, list) else [keys])]
+    missing = [k for k in cache_keys if k not in _REFERENCES and k not in backend.pending_references
+               and not _load_stored(k)]
+    if not missing:
         return
-    backend.pending_references[cache_key] = Prefetch((backend.config_kwargs(), backend.task, target, key, job))
+    known = {k: _REFERENCES[k] for k in cache_keys if k in _REFERENCES}
+    pending = Prefetch((backend.config_kwargs(), backend.task, known, job), missing)
+    for k in missing:
+        backend.pending_references[k] = pending
 
 
 def _collect(backend: "SimBackend", cache_key: tuple) -> None:
-    result = backend.pending_references.pop(cache_key).result()
+    result = backend.pending_references.pop(cache_key).result(cache_key)
     if result is not None:
         _keep(cache_key, np.asarray(result, dtype=np.float64))
 
 
 def _child(folder: str) -> int:
+    global _CHILD_FOLDER
     from .backend import SimBackend
 
     with open(os.path.join(folder, "job.pkl"), "rb") as f:
-        config, task, target, key, job = pickle.load(f)
+        config, task, known, job = pickle.load(f)
+    _REFERENCES.update(known)
+    _CHILD_FOLDER = folder
     sim = SimBackend(**config)
     try:
         sim.reset(task)
         job(sim)
-        reference = _REFERENCES[_cache_key(sim, target, key)]
-        _store(_cache_key(sim, target, key), reference)  # computed in a fresh process: repeatable
-        tmp = os.path.join(folder, "reference.tmp.npy")
-        np.save(tmp, reference)
-        os.replace(tmp, os.path.join(folder, "reference.npy"))  # whole, or not at all
         return 0
     finally:
         sim.close()
