@@ -141,7 +141,8 @@ class MeasureFold(FunnelsBehaviour):
         p: MeasureFoldParams = self.params  # type: ignore[assignment]
         try:  # the keys are reference_fold's own cache keys
             target = Target.model_validate(self.read("target")).pose()
-            keys = [reference_key(p.garment, p.lift, flipped) for flipped in (False, True)[:1 + p.flipped_reference]]
+            sides = (False, True) if p.flipped_reference else (False,)
+            keys = [reference_key(p.garment, p.lift, flipped) for flipped in sides]
             self.backend.prefetch_reference(target, keys, partial(reference_folds if p.flipped_reference else
                                                                   reference_fold, target=target, garment=p.garment,
                                                                   lift=p.lift))
