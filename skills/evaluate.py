@@ -404,6 +404,7 @@ def _task_references(sim: Any, tasks: str, index: int, target: dict[str, float],
     """Task ``index``'s two reference folds (front up, flipped over) in ``sim``'s cache,
     from ``references`` where stored there, else computed now (and stored); returns the
     front-up one."""
+    from funnels.behaviours.behaviour import SkillError
     from funnels.robots.sim.reference import remember
     from funnels.skills.canonicalize import Target
     from funnels.skills.episode import REFERENCE_LIFT, reference_fold, reference_key
@@ -416,7 +417,12 @@ def _task_references(sim: Any, tasks: str, index: int, target: dict[str, float],
             stored = _reference_path(references, tasks, index, category, target, reference_settings(sim), flipped)
             if stored.exists():
                 remember(sim, pose, reference_key(category, REFERENCE_LIFT, flipped), np.load(stored))
-        folds.append(reference_fold(sim, pose, category, flipped=flipped))
+        try:
+            folds.append(reference_fold(sim, pose, category, flipped=flipped))
+        except SkillError:
+            if not flipped:
+                raise
+            continue  # needed only by a fold that lies flipped: its measure tries again and says why
         if stored is not None and not stored.exists():
             _save_reference(stored, folds[-1])
     return folds[0]
