@@ -33,16 +33,9 @@ root:
     - detect_keypoints: {detector: truth}
     - fold_sleeves: {keypoints: "{keypoints}"}
     - fold_half: {keypoints: "{keypoints}"}
-    - measure_fold: {target: {x: 0, y: 0, theta: 0}, garment: shirt, result: "{fold}"}
+    - measure_fold: {target: {x: 0, y: 0, theta: 0}, garment: shirt, result: "{fold}",
+                     flipped_reference: FLIPPED_REFERENCE}
 """
-
-
-def flipped(vertices: np.ndarray) -> np.ndarray:
-    """The garment turned over about the y axis: x mirrored, the layers' heights swapped."""
-    out = vertices.copy()
-    out[:, 0] = -out[:, 0]
-    out[:, 2] = vertices[:, 2].max() + vertices[:, 2].min() - vertices[:, 2]
-    return out
 
 
 def fold_one(job: tuple[str, int, str]) -> tuple[int, str, bool, float, str, float]:
@@ -53,6 +46,7 @@ def fold_one(job: tuple[str, int, str]) -> tuple[int, str, bool, float, str, flo
     from funnels.behaviours.loader import load_tree
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.base import make_backend
+    from funnels.robots.sim.reference import flipped_over
     from funnels.robots.sim.tasks import load_tasks
 
     task = load_tasks(tasks)[index]
@@ -60,16 +54,20 @@ def fold_one(job: tuple[str, int, str]) -> tuple[int, str, bool, float, str, flo
     if mode == "front up":
         task = dataclasses.replace(task, vertices=canonical.copy())
     elif mode == "flipped":
-        task = dataclasses.replace(task, vertices=flipped(canonical))
+        task = dataclasses.replace(task, vertices=flipped_over(canonical))
     else:  # the reference is made from the task's goal: flip that too
-        task = dataclasses.replace(task, vertices=flipped(canonical), goal_canonical=flipped(canonical))
+        turned = flipped_over(canonical)
+        task = dataclasses.replace(task, vertices=turned, goal_canonical=turned.copy())
     t0 = time.monotonic()
     sim = make_backend("sim", {})
     try:
         sim.reset(task)
         sim.advance(1.0)  # a second at rest, as a funnelled garment has before its fold
         with tempfile.TemporaryDirectory() as tmp:
-            (Path(tmp) / "fold_flat.yaml").write_text(TREE)
+            # "flipped" is the front-up reference's score (measure_fold's own choice of the
+            # flipped reference would make it the third row again, in another history).
+            own = "false" if mode == "flipped" else "true"
+            (Path(tmp) / "fold_flat.yaml").write_text(TREE.replace("FLIPPED_REFERENCE", own))
             tree = load_tree(Path(tmp) / "fold_flat.yaml")
         outcome = runner.run(tree, sim, NullLog(), max_ticks=200_000)
         fold = py_trees.blackboard.Blackboard.storage.get("/fold", {})
