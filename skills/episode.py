@@ -37,18 +37,16 @@ REFERENCE_LIFT = 0.12
 """The reference fold's lift: the fold skills' default (FoldParams.lift)."""
 
 
-def reference_key(garment: str, lift: float, flipped: bool = False) -> tuple:
+def reference_key(garment: str, lift: float) -> tuple:
     """The cache key of a reference fold (the prefetch, the stored files and the measure
     must all name it alike)."""
-    return (garment, lift, "flipped") if flipped else (garment, lift)
+    return (garment, lift)
 
 
-def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: float = REFERENCE_LIFT,
-                   flipped: bool = False) -> np.ndarray:
+def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: float = REFERENCE_LIFT) -> np.ndarray:
     """The ground-truth folded configuration: ``garment``'s fold sequence applied, by the
     simulator, to the canonical garment at ``target`` (kept per process, see
-    :func:`funnels.robots.sim.reference.reference_configuration`); with ``flipped``, to the
-    canonical garment turned over (a funnel may leave it so, and its fold differs).
+    :func:`funnels.robots.sim.reference.reference_configuration`).
 
     pybullet blows up on some four-layer folds (docs/sim.md); a blow-up says nothing about
     the fold, so the reference is redone with another lift.
@@ -62,21 +60,10 @@ def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: f
             return plans[i](o.truth["keypoints"], attempt) if i < len(plans) else None
 
         try:
-            return backend.reference_configuration(target, step, key=reference_key(garment, lift, flipped),
-                                                   flipped=flipped)
+            return backend.reference_configuration(target, step, key=reference_key(garment, lift))
         except RuntimeError as exc:
             errors.append(f"lift {attempt:.2f}: {exc}")
-    side = " of the flipped garment" if flipped else ""
-    raise SkillError(f"the reference fold{side} failed: " + "; ".join(errors))
-
-
-def reference_folds(backend: Any, target: Pose2D, garment: str = "shirt", lift: float = REFERENCE_LIFT) -> None:
-    """Both reference folds, front side up first (what most folds need), then flipped over."""
-    for flipped in (False, True):
-        try:
-            reference_fold(backend, target, garment, lift, flipped=flipped)
-        except SkillError:  # the measure that needs it computes it again and reports why
-            pass
+    raise SkillError("the reference fold failed: " + "; ".join(errors))
 
 
 class ResetParams(BaseModel):
@@ -114,7 +101,7 @@ class MeasureFoldParams(BaseModel):
     threshold: float = Field(FOLD_SUCCESS_THRESHOLD, gt=0, description="R_unf under which the fold succeeded")
     lift: float = Field(REFERENCE_LIFT, gt=0, description="lift of the reference fold (as the fold skills')")
     flipped_reference: bool = Field(True, description="a fold that lies flipped over is measured against the "
-                                                      "fold of the flipped canonical garment")
+                                                      "reference fold turned over (false: its mirror only)")
     result: str = Output("{fold}", description="{success, r_unf, r_ca, threshold, flipped}")
 
 
@@ -123,14 +110,14 @@ class MeasureFold(FunnelsBehaviour):
     """Fold success: R_unf against the simulator's reference fold, under a threshold.
 
     A garment the funnel left flipped over (back side up: the reward takes it as
-    canonical) folds into a different configuration from the front-up fold, layers stacked
-    the other way round (docs/sim.md: +0.03 R_unf against the front-up reference). So a
-    fold that lies flipped (the front-up reference's mirror fits it better than the
-    reference itself) is measured against the fold of the flipped canonical garment.
+    canonical) folds with its layers stacked the other way round, which the mirror alone
+    does not match (docs/sim.md: +0.01 R_unf). So a fold that lies flipped (the
+    reference's mirror fits it better than the reference itself) is measured against the
+    reference turned over (``turn_index``: the mesh is symmetric, so the flipped
+    garment's fold is the front-up fold relabelled, up to the sim's noise).
 
-    On a backend that can (the sim), both reference folds are computed in a second process
-    as soon as the garment is reset, front up first, so they are ready, or nearly, when
-    the fold ends.
+    On a backend that can (the sim), the reference fold is computed in a second process
+    as soon as the garment is reset, so it is ready, or nearly, when the fold ends.
     """
 
     def on_setup(self) -> None:
@@ -141,11 +128,8 @@ class MeasureFold(FunnelsBehaviour):
         p: MeasureFoldParams = self.params  # type: ignore[assignment]
         try:  # the keys are reference_fold's own cache keys
             target = Target.model_validate(self.read("target")).pose()
-            sides = (False, True) if p.flipped_reference else (False,)
-            keys = [reference_key(p.garment, p.lift, flipped) for flipped in sides]
-            self.backend.prefetch_reference(target, keys, partial(reference_folds if p.flipped_reference else
-                                                                  reference_fold, target=target, garment=p.garment,
-                                                                  lift=p.lift))
+            self.backend.prefetch_reference(target, [reference_key(p.garment, p.lift)],
+                                            partial(reference_fold, target=target, garment=p.garment, lift=p.lift))
         except Exception:  # noqa: BLE001 - a speed-up only (target not known yet, no child): measured in place
             return
 
@@ -167,12 +151,13 @@ class MeasureFold(FunnelsBehaviour):
             return tuple(float(np.linalg.norm(verts[:, :2] - c[:, :2], axis=1).mean()) / scale
                          for c in (ref, mirrored_goal(ref, mirror_index=mirror_index)))
 
-        # Which way up the garment lies, by the front-up reference alone; then one
-        # reference, and the mirror counts as well as the reference itself.
+        # Which way up the garment lies, by the reference's mirror fitting better; then
+        # the mirror counts as well as the reference itself.
         as_is, mirrored = unfolded(reference)
         flipped = mirrored < as_is
-        if flipped and p.flipped_reference:
-            reference = reference_fold(self.backend, target, p.garment, p.lift, flipped=True)
+        turn_index = truth.get("turn_index")
+        if flipped and p.flipped_reference and turn_index is not None:
+            reference = reference[np.asarray(turn_index)]
             as_is, mirrored = unfolded(reference)
         r_unf = min(as_is, mirrored)
         # The paper also reports success by R_CA (the fold's shape after the best rigid fit).

@@ -220,7 +220,7 @@ class FoldResult:
     success: bool = False  # by R_unf, as measure_fold decides
     r_unf: float = math.nan
     r_ca: float = math.nan
-    flipped: bool = False  # the fold lay flipped over, measured against the flipped reference
+    flipped: bool = False  # the fold lay flipped over, measured against the reference turned over
     iou: float = math.nan  # of the garment when the fold began
     steps: int = 0  # unfolding actions taken
     fold_error: str = ""  # why the fold skills refused or failed ("" when they ran)
@@ -241,8 +241,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     the keypoints are found; the other rows detect keypoints wherever their start left
     the garment.
 
-    The reference folds (front side up, and flipped over for a fold that ends so) are
-    computed first, on the fresh backend: pybullet's results depend on what ran before in
+    The reference fold is computed first, on the fresh backend: pybullet's results depend on what ran before in
     the process, so a reference made after the row's own actions would differ from row to
     row (in a fresh process it is the same every time).
     """
@@ -401,31 +400,22 @@ def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | No
 
 def _task_references(sim: Any, tasks: str, index: int, target: dict[str, float],
                      references: str | None) -> np.ndarray:
-    """Task ``index``'s two reference folds (front up, flipped over) in ``sim``'s cache,
-    from ``references`` where stored there, else computed now (and stored); returns the
-    front-up one."""
-    from funnels.behaviours.behaviour import SkillError
+    """Task ``index``'s reference fold in ``sim``'s cache, from ``references`` where stored
+    there, else computed now (and stored)."""
     from funnels.robots.sim.reference import remember
     from funnels.skills.canonicalize import Target
     from funnels.skills.episode import REFERENCE_LIFT, reference_fold, reference_key
 
     category, pose = sim.task.category, Target.model_validate(target).pose()
-    folds = []
-    for flipped in (False, True):
-        stored = None
-        if references:
-            stored = _reference_path(references, tasks, index, category, target, reference_settings(sim), flipped)
-            if stored.exists():
-                remember(sim, pose, reference_key(category, REFERENCE_LIFT, flipped), np.load(stored))
-        try:
-            folds.append(reference_fold(sim, pose, category, flipped=flipped))
-        except SkillError:
-            if not flipped:
-                raise
-            continue  # needed only by a fold that lies flipped: its measure tries again and says why
-        if stored is not None and not stored.exists():
-            _save_reference(stored, folds[-1])
-    return folds[0]
+    stored = None
+    if references:
+        stored = _reference_path(references, tasks, index, category, target, reference_settings(sim))
+        if stored.exists():
+            remember(sim, pose, reference_key(category, REFERENCE_LIFT), np.load(stored))
+    fold = reference_fold(sim, pose, category)
+    if stored is not None and not stored.exists():
+        _save_reference(stored, fold)
+    return fold
 
 
 def reference_settings(sim: Any) -> dict[str, Any]:
@@ -436,14 +426,17 @@ def reference_settings(sim: Any) -> dict[str, Any]:
 
 
 def _reference_path(references: str, tasks: str, index: int, category: str, target: dict[str, float],
-                    settings: dict[str, Any], flipped: bool = False) -> Path:
+                    settings: dict[str, Any]) -> Path:
     """Where task ``index``'s reference fold is kept: named by the task file's content (not
-    its path, so a copy of the file elsewhere finds the same references), target and the
-    backend's :func:`reference_settings`. (A change to the fold code itself is not seen:
-    start a new folder.)"""
+    its path, so a copy of the file elsewhere finds the same references), target, the
+    backend's :func:`reference_settings` and the code that computes it (a code change
+    makes new references, as in the user's store)."""
+    from funnels.robots.sim.reference import code_version
+
     content = hashlib.sha1(Path(tasks).read_bytes()).hexdigest()
-    tag = hashlib.sha1(json.dumps([content, target, settings], sort_keys=True, default=repr).encode()).hexdigest()[:10]
-    return Path(references) / f"{index:03d}_{category}{'_flipped' if flipped else ''}_{tag}.npy"
+    tag = hashlib.sha1(json.dumps([content, target, settings, code_version()], sort_keys=True,
+                                  default=repr).encode()).hexdigest()[:10]
+    return Path(references) / f"{index:03d}_{category}_{tag}.npy"
 
 
 def _save_reference(stored: Path, reference: np.ndarray) -> None:

@@ -79,17 +79,18 @@ def test_reference_folds_are_named_by_every_backend_setting() -> None:
     assert plain["rest_before_pick_place"] is True
 
 
-def test_a_fold_lying_flipped_over_is_measured_against_the_flipped_reference(monkeypatch) -> None:
-    """A shirt funnelled back side up folds differently (docs/sim.md): measure_fold tells
-    which way up the garment lies by the front-up reference (its mirror fits better) and
-    then measures against the fold of the flipped canonical garment."""
+def test_a_fold_lying_flipped_over_is_measured_against_the_reference_turned_over(monkeypatch) -> None:
+    """A shirt funnelled back side up folds with its layers stacked the other way round
+    (docs/sim.md): measure_fold tells which way up it lies by the reference (its mirror
+    fits better) and measures against the reference turned over, which the mirror alone
+    does not match."""
     import numpy as np
     import py_trees
 
     from funnels.behaviours import runner
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.sim.backend import SimBackend
-    from funnels.robots.sim.reference import flipped_over
+    from funnels.robots.sim.garments import FRONT, SEAM
     from funnels.robots.sim.tasks import make_task, place
     from funnels.skills import episode
     from funnels.skills.evaluate import MEASURE_TREE, _load_text
@@ -97,15 +98,16 @@ def test_a_fold_lying_flipped_over_is_measured_against_the_flipped_reference(mon
     sim = SimBackend(image_size=64)
     try:
         sim.reset(make_task("shirt", "canonical", 0, 0, world=sim.world))
-        goal = sim.task.goal_canonical
-        front_up = place(goal, (0.0, 0.0, 0.0))
-        back_up = place(flipped_over(goal), (0.0, 0.0, 0.0))
-        # Stand-in references: the flipped one 5 cm off, so which one was used shows.
+        goal, g = sim.task.goal_canonical, sim.garment
+        # A stand-in fold whose layers differ: the front layer lies 5 cm further up.
+        reference = place(goal, (0.0, 0.0, 0.0))
+        front = g.vertex_layer == FRONT
+        reference[front, 1] += 0.05
         asked = []
 
-        def fake_reference(backend, target, garment="shirt", lift=0.12, flipped=False):
-            asked.append(flipped)
-            return back_up + [0.0, 0.05, 0.0] if flipped else front_up
+        def fake_reference(backend, target, garment="shirt", lift=0.12):
+            asked.append(garment)
+            return reference.copy()
 
         monkeypatch.setattr(episode, "reference_fold", fake_reference)
         scale = episode.canonical_scale(goal)
@@ -118,15 +120,15 @@ def test_a_fold_lying_flipped_over_is_measured_against_the_flipped_reference(mon
             assert runner.run(_load_text(text, "measure"), sim, NullLog()).status == "SUCCESS"
             return py_trees.blackboard.Blackboard.storage["/fold"]
 
-        fold = measured(front_up)
-        assert not fold["flipped"] and fold["r_unf"] < 1e-6 and asked == [False]
-        asked.clear()
-        fold = measured(back_up)
-        assert fold["flipped"] and asked == [False, True]
-        assert fold["r_unf"] == pytest.approx(0.05 / scale, rel=1e-3)  # against the flipped reference
-        asked.clear()
-        fold = measured(back_up, flipped_reference=False)
-        assert fold["flipped"] and asked == [False] and fold["r_unf"] < 0.01  # the mirror of the front-up one
+        fold = measured(reference)
+        assert not fold["flipped"] and fold["r_unf"] < 1e-3 and asked == ["shirt"]
+        turned = reference[g.turn_index]  # the same fold, garment turned over (back layer 5 cm up)
+        fold = measured(turned)
+        assert fold["flipped"] and fold["r_unf"] < 1e-3  # against the reference turned over
+        fold = measured(turned, flipped_reference=False)
+        # The mirror alone leaves the layers' offset: every front and back vertex 5 cm off.
+        assert fold["flipped"] and fold["r_unf"] == pytest.approx(0.05 * np.mean(g.vertex_layer != SEAM) / scale,
+                                                                  rel=0.05)
     finally:
         sim.close()
 

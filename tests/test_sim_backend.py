@@ -354,17 +354,16 @@ def test_a_prefetched_reference_comes_from_the_second_process(monkeypatch) -> No
         b.close()
 
 
-def _front_and_back(sim: SimBackend) -> None:
-    """A reference job that makes two: the canonical garment settled front up, then flipped over."""
+def _short_and_long(sim: SimBackend) -> None:
+    """A reference job that makes two (here the same settled garment under two names)."""
     sim.reference_configuration(Pose2D(0.05, 0.0, 0.0), lambda obs, i: None, key="front")
-    sim.reference_configuration(Pose2D(0.05, 0.0, 0.0), lambda obs, i: None, key="back", flipped=True)
+    sim.reference_configuration(Pose2D(0.05, 0.0, 0.0), lambda obs, i: None, key="back")
 
 
 def test_one_child_makes_several_references_and_hands_each_over_when_made(monkeypatch) -> None:
-    """measure_fold prefetches the front-up and the flipped reference in one child; the
-    first is used while the second is still coming; one the run has is not made again."""
+    """A job may make several references in one child: the first is used while the
+    second is still coming; one the run has is not made again."""
     from funnels.robots.sim import reference
-    from funnels.robots.sim.tasks import place
 
     monkeypatch.setenv("FUNNELS_CACHE_DIR", "")  # nothing from the disk: only the child
     monkeypatch.setattr(reference, "_REFERENCES", {})
@@ -372,22 +371,21 @@ def test_one_child_makes_several_references_and_hands_each_over_when_made(monkey
     target = Pose2D(0.05, 0.0, 0.0)
     try:
         b.reset(make_task("shirt", "canonical", 0, 0, world=b.world))
-        b.prefetch_reference(target, ["front", "back"], _front_and_back)
+        b.prefetch_reference(target, ["front", "back"], _short_and_long)
         pending = b.pending_references[reference._cache_key(b, target, "front")]
         assert b.pending_references[reference._cache_key(b, target, "back")] is pending
-        front = b.reference_configuration(target, lambda obs, i: None, key="front")
+        b.reference_configuration(target, lambda obs, i: None, key="front")
         assert pending.waiting == {reference._cache_key(b, target, "back")}  # the other still to come
-        back = b.reference_configuration(target, lambda obs, i: None, key="back", flipped=True)
+        with monkeypatch.context() as m:  # handed over by the child, not computed here
+            m.setattr(b.world, "load", lambda *a, **k: pytest.fail("computed in the run's process"))
+            back = b.reference_configuration(target, lambda obs, i: None, key="back")
         assert pending.process.poll() is not None and not os.path.exists(pending.folder)
-        # The flipped one started from the garment turned over: each vertex near its mirror place.
-        turned = place(reference.flipped_over(b.task.goal_canonical), (target.x, target.y, target.theta))
-        near = np.linalg.norm(back[:, :2] - turned[:, :2], axis=1).mean()
-        assert near < 0.01 < np.linalg.norm(back[:, :2] - front[:, :2], axis=1).mean()
+        assert np.isfinite(back).all() and abs(back[:, 0].mean() - 0.05) < 0.02
 
         del reference._REFERENCES[reference._cache_key(b, target, "back")]
-        b.prefetch_reference(target, ["front", "back"], _front_and_back)
+        b.prefetch_reference(target, ["front", "back"], _short_and_long)
         assert list(b.pending_references) == [reference._cache_key(b, target, "back")]  # front is known
-        again = b.reference_configuration(target, lambda obs, i: None, key="back", flipped=True)
+        again = b.reference_configuration(target, lambda obs, i: None, key="back")
         np.testing.assert_array_equal(again, back)  # the same, from a fresh process
     finally:
         b.close()

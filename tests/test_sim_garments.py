@@ -90,3 +90,20 @@ def test_many_instances_mesh_with_an_exact_mirror() -> None:
     for category, seed in [("shirt", 38), ("shirt", 3000), ("shirt", 3045), ("jumpsuit", 88)]:
         g = make_garment(category, seed)
         assert (g.mirror_index[g.mirror_index] == np.arange(g.n_vertices)).all()
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_turning_a_garment_over_relabels_its_own_mesh(category: str) -> None:
+    """``turn_index`` is exact: the garment turned over (mirrored, layers swapped) is the
+    same mesh with its vertices relabelled, so its fold is the front-up fold relabelled
+    (what measure_fold relies on for a shirt funnelled back side up)."""
+    from funnels.robots.sim.reference import flipped_over
+
+    for seed in (0, 38):
+        g = make_garment(category, seed)
+        t = g.turn_index
+        assert (t[t] == np.arange(g.n_vertices)).all()  # turning over twice is the identity
+        np.testing.assert_array_equal(flipped_over(g.vertices), g.vertices[t])
+        assert {tuple(sorted(f)) for f in g.triangles} == {tuple(sorted(f)) for f in t[g.triangles]}
+        layer = g.vertex_layer
+        assert ((layer == SEAM) == (layer[t] == SEAM)).all() and ((layer == FRONT) == (layer[t] == BACK)).all()

@@ -5,7 +5,7 @@ The clock is simulated time; each ``Motion.poll()`` advances it by ``tick_time``
 
 Privileged ``Observation.truth`` keys: ``mask`` (H, W) bool, ``goal_mask``, ``vertices``
 (N, 3), ``goal_vertices`` (N, 3, same order), ``keypoints`` {name: (3,)},
-``keypoint_ids`` {name: vertex id}, ``category``, ``mirror_index`` (N,),
+``keypoint_ids`` {name: vertex id}, ``category``, ``mirror_index`` (N,), ``turn_index`` (N,),
 ``canonical_size`` (w, h) m of the settled canonical, ``triangles``, ``face_layer``,
 ``vertex_layer``, ``goal_pose`` (x, y, theta), ``instance_seed``, ``split``,
 ``arm_joints`` {arm: (6,)}, ``settled`` (bool), ``table_rgb``.
@@ -224,6 +224,7 @@ class SimBackend:
             keypoint_ids=dict(g.keypoints),
             category=g.category,
             mirror_index=g.mirror_index.copy(),
+            turn_index=g.turn_index.copy(),
             canonical_size=size,
             triangles=g.triangles,
             face_layer=g.face_layer,
@@ -306,11 +307,11 @@ class SimBackend:
             raise IndexError(f"{path} holds {len(tasks)} tasks; there is no task {index}")
         return tasks[index]
 
-    def reference_configuration(self, target: Any, step: Any, key: Any = None, flipped: bool = False) -> np.ndarray:
+    def reference_configuration(self, target: Any, step: Any, key: Any = None) -> np.ndarray:
         """Ground truth for downstream metrics: see :mod:`.reference` (privileged, sim only)."""
         from .reference import reference_configuration
 
-        return reference_configuration(self, target, step, key=key, flipped=flipped)
+        return reference_configuration(self, target, step, key=key)
 
     def close(self) -> None:
         self._cancel_running()

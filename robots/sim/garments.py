@@ -16,6 +16,10 @@ Conventions:
       closer layers pass through each other at load).
     * ``mirror_index[i]`` is the vertex that ``i`` becomes under x -> -x (exact: the grid,
       the snapping and the layer split are all mirror symmetric by construction).
+    * ``turn_index[i]`` is the vertex that ``i`` becomes when the garment is turned over
+      about its body axis (x -> -x and the layers swapped: a front vertex takes the place
+      of its mirror's back twin). Exact too, since both layers are one outline's grid; so
+      the garment turned over is the same mesh relabelled, and so is anything done to it.
 
 Vertex budget: 480 vertices per garment by default. SIM_NOTES measured pybullet's
 mass-spring cloth with self-collision at 1/240 s: ~500 vertices cost ~10 ms per step at
@@ -250,6 +254,7 @@ class Garment:
         face_layer: (M,) FRONT or BACK.
         keypoints: name -> vertex index (on the front layer or a seam).
         mirror_index: (N,) the vertex each vertex becomes under x -> -x.
+        turn_index: (N,) the vertex each vertex becomes when the garment is turned over.
         outline: (K, 2) the full outline polygon.
         params: the sampled outline parameters (metres, radians) plus ``spacing``.
         split: ``"train"`` or ``"test"`` (:func:`split_of`).
@@ -263,6 +268,7 @@ class Garment:
     face_layer: np.ndarray
     keypoints: dict[str, int]
     mirror_index: np.ndarray
+    turn_index: np.ndarray
     outline: np.ndarray
     params: dict[str, float] = field(default_factory=dict)
     split: str = "train"
@@ -348,7 +354,7 @@ def _build_garment(category: str, seed: int, vertex_budget: int) -> Garment:
             hi, best = h, (h, mesh)
     if best is None:
         best = (hi, _two_layer_mesh(poly, open_flags, hi))
-    h, (verts, tris, vlayer, flayer, mirror) = best
+    h, (verts, tris, vlayer, flayer, mirror, turn) = best
     # Centre the bounding box at the origin (x is already symmetric).
     cy = (verts[:, 1].max() + verts[:, 1].min()) / 2
     verts[:, 1] -= cy
@@ -364,6 +370,7 @@ def _build_garment(category: str, seed: int, vertex_budget: int) -> Garment:
         face_layer=flayer,
         keypoints=keypoints,
         mirror_index=mirror,
+        turn_index=turn,
         outline=poly,
         params=params,
         split=split_of(category, seed),
@@ -580,7 +587,9 @@ def _two_layer_mesh(poly: np.ndarray, open_flags: np.ndarray, h: float):
     mirror = np.zeros(len(verts), dtype=np.int64)
     mirror[:n] = mirror2d
     mirror[n:] = back_index[mirror2d[back_only]]
-    return verts, all_tris, vlayer, flayer, mirror
+    twin = np.arange(len(verts))  # the same grid point on the other layer (a seam is its own)
+    twin[back_only], twin[n + np.arange(len(back_only))] = n + np.arange(len(back_only)), back_only
+    return verts, all_tris, vlayer, flayer, mirror, twin[mirror]
 
 
 def _keypoint_vertices(

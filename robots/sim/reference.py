@@ -45,7 +45,7 @@ _CHILD_FOLDER: str | None = None  # set in a prefetch child: where its reference
 
 
 def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn, *, max_steps: int = 4,
-                            settle: float = 1.0, key: Hashable | None = None, flipped: bool = False) -> np.ndarray:
+                            settle: float = 1.0, key: Hashable | None = None) -> np.ndarray:
     """The vertices the actions of ``step`` leave the canonical garment in, at ``target``.
 
     Args:
@@ -56,8 +56,6 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
         settle: idle seconds after the last action, so the cloth comes to rest.
         key: names what ``step`` does (e.g. the fold and its lift); given, the result is
             kept and reused for the same garment instance, target and world config.
-        flipped: start from the canonical garment turned over (:func:`flipped_over`), as a
-            funnel may leave it; ``key`` must say so too.
 
     Raises:
         RuntimeError: when a planned action is refused or fails (the reason is given).
@@ -78,8 +76,7 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
     saved_clock, saved_q, saved_ee = backend._clock, dict(backend._q), dict(backend._ee)
     log, backend.log = backend.log, None  # the reference run is not part of the recording
     try:
-        start = flipped_over(task.goal_canonical) if flipped else task.goal_canonical
-        world.load(backend.garment, place(start, (target.x, target.y, target.theta)), task.scene)
+        world.load(backend.garment, place(task.goal_canonical, (target.x, target.y, target.theta)), task.scene)
         backend.monitor.reset(world.vertices(), settled=True)
         for i in range(max_steps):
             action = step(backend.observe(), i)
@@ -109,9 +106,9 @@ def reference_configuration(backend: "SimBackend", target: Pose2D, step: StepFn,
 
 def flipped_over(canonical: np.ndarray) -> np.ndarray:
     """The canonical garment (centred in its own frame) turned over about its body axis:
-    x mirrored and the layers' heights swapped, back side up. The reward counts it as
-    canonical; its fold is not the front-up fold mirrored (the layers stack the other way
-    round: docs/sim.md), so it has a reference of its own."""
+    x mirrored and the layers' heights swapped, back side up, as a funnel may leave it
+    (the reward counts it as canonical). The same positions as ``canonical[turn_index]``
+    for the garment's exact mesh (:mod:`funnels.robots.sim.garments`)."""
     v = np.array(canonical, dtype=np.float64)
     out = v.copy()
     out[:, 0] = -v[:, 0]

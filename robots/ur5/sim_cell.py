@@ -246,8 +246,8 @@ class SimulatedCellBackend(UR5Backend):
     def load_task(self, path: str, index: int = 0) -> Any:
         return self.sim.load_task(path, index)
 
-    def reference_configuration(self, target: Any, step: Any, key: Any = None, flipped: bool = False) -> np.ndarray:
-        return self.sim.reference_configuration(target, step, key=key, flipped=flipped)
+    def reference_configuration(self, target: Any, step: Any, key: Any = None) -> np.ndarray:
+        return self.sim.reference_configuration(target, step, key=key)
 
     def close(self) -> None:
         super().close()
