@@ -2,16 +2,18 @@
 
 For the first N tasks of a shirt task file, the settled canonical garment is laid flat at
 the target, either as it is or flipped over (mirrored in x, its two layers' heights
-swapped), and folded with the truth keypoints (fold_sleeves, fold_half); measure_fold
-scores it against the reference fold. Three rows per task, each in a fresh process:
+swapped), and folded as fold_shirt.yaml folds (template keypoints, fold_sleeves,
+fold_half), each in a fresh process. measure_fold scores each fold twice against the
+task's reference fold:
 
-    front up     the canonical garment, against its reference
-    flipped      the flipped garment, against the same reference (what fold_shirt measures)
-    flipped/own  the flipped garment, against the fold of the flipped canonical garment
+    turned   a fold lying flipped against the reference turned over (measure_fold's rule)
+    mirror   against the reference's mirror only (``flipped_reference: false``)
+
+The two agree for a fold lying front up.
 
     python bench/fold_flipped.py [--n 4] [--workers 2] [--tasks runs/bench_tasks/shirt_hard_test_50_s0.npz]
 
-Prints a table and one summary line (docs/sim.md, session 8, has the numbers).
+Prints a table and one summary line (docs/sim.md, session 9, has the numbers).
 """
 
 from __future__ import annotations
@@ -26,20 +28,24 @@ from pathlib import Path
 
 import numpy as np
 
-MODES = ("front up", "flipped", "flipped/own")
+STARTS = ("front up", "flipped")
 TREE = """name: fold_flat
 root:
   sequence:
-    - detect_keypoints: {detector: truth}
+    - reset_garment: {tasks: TASKS, index: 0}
+    - wait: {seconds: 1.0}  # a second at rest, as a funnelled garment has before its fold
+    - detect_keypoints: {detector: template}
     - fold_sleeves: {keypoints: "{keypoints}"}
     - fold_half: {keypoints: "{keypoints}"}
-    - measure_fold: {target: {x: 0, y: 0, theta: 0}, garment: shirt, result: "{fold}",
-                     flipped_reference: FLIPPED_REFERENCE}
+    - measure_fold: {target: {x: 0, y: 0, theta: 0}, garment: shirt, result: "{fold}"}
+    - measure_fold: {target: {x: 0, y: 0, theta: 0}, garment: shirt, result: "{fold_mirror}",
+                     flipped_reference: false}
 """
 
 
-def fold_one(job: tuple[str, int, str]) -> tuple[int, str, bool, float, str, float]:
-    tasks, index, mode = job
+def fold_one(job: tuple[str, int, str]) -> tuple[int, str, bool, float, float, str, float]:
+    """(index, start, lay flipped, R_unf turned, R_unf mirror, reason, wall)."""
+    tasks, index, start = job
     import py_trees
 
     from funnels.behaviours import runner
@@ -47,32 +53,25 @@ def fold_one(job: tuple[str, int, str]) -> tuple[int, str, bool, float, str, flo
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.base import make_backend
     from funnels.robots.sim.reference import flipped_over
-    from funnels.robots.sim.tasks import load_tasks
+    from funnels.robots.sim.tasks import load_tasks, save_tasks
 
     task = load_tasks(tasks)[index]
     canonical = np.asarray(task.goal_canonical, float)
-    if mode == "front up":
-        task = dataclasses.replace(task, vertices=canonical.copy())
-    elif mode == "flipped":
-        task = dataclasses.replace(task, vertices=flipped_over(canonical))
-    else:  # the reference is made from the task's goal: flip that too
-        turned = flipped_over(canonical)
-        task = dataclasses.replace(task, vertices=turned, goal_canonical=turned.copy())
+    task = dataclasses.replace(task, vertices=canonical.copy() if start == "front up" else flipped_over(canonical))
     t0 = time.monotonic()
     sim = make_backend("sim", {})
     try:
-        sim.reset(task)
-        sim.advance(1.0)  # a second at rest, as a funnelled garment has before its fold
+        # Reset by the tree, as fold_shirt.yaml does: measure_fold's second process then
+        # makes the reference in a fresh process (one made here after the fold would differ).
         with tempfile.TemporaryDirectory() as tmp:
-            # "flipped" is the front-up reference's score (measure_fold's own choice of the
-            # flipped reference would make it the third row again, in another history).
-            own = "false" if mode == "flipped" else "true"
-            (Path(tmp) / "fold_flat.yaml").write_text(TREE.replace("FLIPPED_REFERENCE", own))
+            start_file = save_tasks([task], Path(tmp) / "start.npz")
+            (Path(tmp) / "fold_flat.yaml").write_text(TREE.replace("TASKS", f'"{start_file}"'))
             tree = load_tree(Path(tmp) / "fold_flat.yaml")
-        outcome = runner.run(tree, sim, NullLog(), max_ticks=200_000)
-        fold = py_trees.blackboard.Blackboard.storage.get("/fold", {})
-        return (index, mode, bool(fold.get("success")), float(fold.get("r_unf", np.nan)),
-                (outcome.reason or "")[:80], time.monotonic() - t0)
+            outcome = runner.run(tree, sim, NullLog(), max_ticks=200_000)
+        board = py_trees.blackboard.Blackboard.storage
+        fold, mirror = board.get("/fold", {}), board.get("/fold_mirror", {})
+        return (index, start, bool(fold.get("flipped")), float(fold.get("r_unf", np.nan)),
+                float(mirror.get("r_unf", np.nan)), (outcome.reason or "")[:80], time.monotonic() - t0)
     finally:
         sim.close()
 
@@ -88,22 +87,25 @@ def main() -> int:
         print(f"{args.tasks}: no such task file (make one with `funnels tasks generate --category shirt "
               "--kind hard --split test --n 50 --out FILE`, or run bench/fold_table.py)", file=sys.stderr)
         return 2
-    jobs = [(args.tasks, i, m) for i in range(args.n) for m in MODES]
+    # Front up first: the flipped starts then find their task's reference stored (the same key).
+    jobs = [(args.tasks, i, start) for start in STARTS for i in range(args.n)]
     rows: dict[tuple[int, str], tuple] = {}
     t0 = time.monotonic()
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
         for r in pool.imap_unordered(fold_one, jobs):
             rows[(r[0], r[1])] = r
-            print(f"task {r[0]} {r[1]:<12} R_unf {r[3]:.3f} {'ok' if r[2] else 'FAILED'} {r[4]} ({r[5]:.0f} s)",
-                  flush=True)
-    print(f"\n{'task':<6}" + "".join(f"{m:>14}" for m in MODES))
+            print(f"task {r[0]} {r[1]:<9} lies {'flipped ' if r[2] else 'front up'} R_unf turned {r[3]:.3f} "
+                  f"mirror {r[4]:.3f} {r[5]} ({r[6]:.0f} s)", flush=True)
+    columns = [("front up", 3), ("flipped", 3), ("flipped", 4)]
+    print(f"\n{'task':<6}{'front up':>14}{'flipped/turned':>16}{'flipped/mirror':>16}")
     for i in range(args.n):
-        print(f"{i:<6}" + "".join(f"{rows[(i, m)][3]:>14.3f}" for m in MODES))
-    means = {m: float(np.mean([rows[(i, m)][3] for i in range(args.n)])) for m in MODES}
-    print(f"{'mean':<6}" + "".join(f"{means[m]:>14.3f}" for m in MODES))
-    print(f"summary: {args.n} shirts folded flat, mean R_unf front up {means['front up']:.3f}, flipped "
-          f"{means['flipped']:.3f} (vs its own reference {means['flipped/own']:.3f}); "
-          f"{time.monotonic() - t0:.0f} s")
+        print(f"{i:<6}" + "".join(f"{rows[(i, s)][c]:>{w}.3f}" for (s, c), w in zip(columns, (14, 16, 16))))
+    means = [float(np.mean([rows[(i, s)][c] for i in range(args.n)])) for s, c in columns]
+    print(f"{'mean':<6}{means[0]:>14.3f}{means[1]:>16.3f}{means[2]:>16.3f}")
+    lay = sum(rows[(i, "flipped")][2] for i in range(args.n))
+    print(f"summary: {args.n} shirts folded flat, mean R_unf front up {means[0]:.3f}, flipped against the "
+          f"reference turned over {means[1]:.3f}, against its mirror only {means[2]:.3f} ({lay}/{args.n} "
+          f"flipped folds seen as flipped); {time.monotonic() - t0:.0f} s")
     return 0
 
 
