@@ -15,7 +15,7 @@ from test_ur5_support import write_config
 from funnels.behaviours import runner
 from funnels.behaviours.loader import load_tree
 from funnels.behaviours.tick_log import NullLog
-from funnels.robots.base import MotionStatus, PickPlace
+from funnels.robots.base import MotionStatus, PickPlace, Pose2D
 from funnels.robots.sim.backend import SimBackend
 from funnels.robots.ur5.config import load_config
 from funnels.robots.ur5.sim_cell import SimulatedCellBackend, write_sim_calibration
@@ -80,6 +80,35 @@ def test_fold_shirt_tree_runs_through_the_ur5_backend_on_simulated_arms(tmp_path
     fold = py_trees.blackboard.Blackboard.storage.get("/fold")
     assert (fold is not None and "r_unf" in fold) or result.reason.startswith(
         "measure_fold: the reference fold failed"), result.reason
+
+
+def _settle_only(sim: SimBackend) -> None:
+    sim.reference_configuration(Pose2D(0.0, 0.0, 0.0), lambda obs, i: None, key="settled")
+
+
+def test_the_cell_makes_its_reference_folds_in_a_second_process(tmp_path: Path) -> None:
+    """measure_fold's prefetch works through the cell as on the sim backend: the cell's
+    reset calls the hook, and the reference comes from a fresh process, not from the
+    cell's own world after the run (another history, and the run waits for it)."""
+    sim = SimBackend(kind="canonical", seed=1, image_size=64)
+    cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
+    try:
+        resets = []
+        cell.on_reset(lambda: resets.append(cell.sim.task))
+        cell.reset()
+        assert resets == [sim.task]
+        cell.prefetch_reference(Pose2D(0.0, 0.0, 0.0), "settled", _settle_only)
+        (pending,) = sim.pending_references.values()
+        loads = []
+        sim.world.load, load = (lambda *a, **k: loads.append(a)), sim.world.load
+        try:
+            got = cell.reference_configuration(Pose2D(0.0, 0.0, 0.0), lambda obs, i: None, key="settled")
+        finally:
+            sim.world.load = load
+        assert not loads and pending.process.poll() is not None and np.isfinite(got).all()
+    finally:
+        cell.close()
+        sim.close()
 
 
 def test_ur5_sim_backend_is_registered_and_refuses_real_drivers(tmp_path: Path) -> None:

@@ -249,6 +249,13 @@ class SimulatedCellBackend(UR5Backend):
     def reference_configuration(self, target: Any, step: Any, key: Any = None) -> np.ndarray:
         return self.sim.reference_configuration(target, step, key=key)
 
+    def prefetch_reference(self, target: Any, keys: Any, job: Any) -> None:
+        """As the sim backend: the reference fold is the sim's, made in a second process."""
+        self.sim.prefetch_reference(target, keys, job)
+
+    def on_reset(self, hook: Any) -> None:
+        self.sim.on_reset(hook)  # the cell's reset is the sim's
+
     def close(self) -> None:
         super().close()
         if self._own_sim:
