@@ -105,7 +105,10 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--n", type=int, help="only the first N tasks")
     e.add_argument("--workers", type=int, default=2, help="parallel sim workers on Ray; 0: in this process")
     e.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
-    e.add_argument("--out", type=Path, help="results folder (default runs/eval-funnel-<time>)")
+    e.add_argument("--out", type=Path, help="results folder (default runs/eval-funnel-<time>), rewritten after "
+                                            "every episode")
+    e.add_argument("--resume", action="store_true", help="keep the episodes already in --out (the same tasks, "
+                                                         "settings and code) and run only the others")
     e.set_defaults(func=cmd_eval_funnel)
     f = esub.add_parser("fold", help="the folding table: fold success from the crumpled start, after flings, "
                                      "after the funnel")
@@ -307,15 +310,20 @@ def cmd_eval_funnel(args: argparse.Namespace) -> int:
         raise BadInput(f"{args.tasks}: task file not found (make one with `funnels tasks generate`)")
     out = args.out or Path("runs") / f"eval-funnel-{time.strftime('%Y%m%d-%H%M%S')}"
     start = time.monotonic()
-    results = evaluate.evaluate_funnel(str(args.tasks), n=args.n, workers=args.workers,
-                                       ray_address=args.ray_address, policy=policy_spec(args.policy),
-                                       primitives=args.primitives, steps=args.steps,
-                                       backend={"category": args.category})
+    if args.resume and args.out is None:
+        raise BadInput("--resume needs --out: the folder of the evaluation to go on with")
+    try:
+        results = evaluate.evaluate_funnel(str(args.tasks), n=args.n, workers=args.workers,
+                                           ray_address=args.ray_address, out=out, resume=args.resume,
+                                           policy=policy_spec(args.policy), primitives=args.primitives,
+                                           steps=args.steps, backend={"category": args.category})
+    except ValueError as exc:  # --resume on a folder of another run
+        raise BadInput(str(exc)) from None
     summary = evaluate.summarise(results)
     label = f"{args.policy}/{args.primitives}"
     print(evaluate.format_table(summary, label))
     failed = [r for r in results if r.error]
-    csv_path, _ = evaluate.write_results(results, out)
+    csv_path = out / "episodes.csv"
     print(f"{len(results) - len(failed)} episodes ({len(failed)} failed), "
           f"{time.monotonic() - start:.0f} s wall; results in {csv_path.parent}")
     return EXIT_FAILURE if len(failed) == len(results) else EXIT_SUCCESS

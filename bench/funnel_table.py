@@ -3,15 +3,21 @@
 Primitive ablation (the paper's Table: fling only, pick&place only, both) on hard and easy
 shirt tasks of the test split, then every category with both primitives. Tasks are
 generated once per (category, kind) into --tasks-dir and reused. Slow: each action is
-5-15 s of wall time here, so the defaults (20 tasks per row) take hours on 2 cores.
+5-15 s of wall time here, so the defaults (20 tasks per row) take hours on 2 cores
+(about 7 for the whole table). Each row's episodes land in --out/<row>/ as they finish,
+and a run picks up where the last one in the same --out stopped (same tasks, settings and
+code; another code version is refused): the table can be finished in several sittings,
+and Ctrl-C loses at most the episodes running.
 
     python bench/funnel_table.py [--n 20] [--steps 10] [--workers 2] [--policy expert]
         [--kinds hard,easy] [--categories shirt,pants,...; "" for none] [--skip-ablation]
+        [--out runs/funnel_table]
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -39,6 +45,8 @@ def main() -> None:
     parser.add_argument("--categories", default="shirt,pants,skirt,dress,jumpsuit")
     parser.add_argument("--skip-ablation", action="store_true")
     parser.add_argument("--kinds", default="hard,easy", help="task kinds of the primitive ablation")
+    parser.add_argument("--out", type=Path, default=Path("runs/funnel_table"),
+                        help="one folder per row; a run goes on with the episodes already there")
     args = parser.parse_args()
     args.tasks_dir.mkdir(parents=True, exist_ok=True)
 
@@ -51,10 +59,14 @@ def main() -> None:
     runs += [(c, "hard", "both") for c in args.categories.split(",") if c and (c != "shirt" or not shirt_hard_done)]
     for category, kind, primitives in runs:
         tasks = task_file(args.tasks_dir, category, kind, args.n, args.seed)
-        results = evaluate.evaluate_funnel(tasks, workers=args.workers, policy=args.policy, primitives=primitives,
-                                           steps=args.steps, backend={"category": category}, progress=False)
-        summary = evaluate.summarise(results)
         label = f"{category} {kind} {primitives}"
+        try:
+            results = evaluate.evaluate_funnel(tasks, workers=args.workers, policy=args.policy,
+                                               primitives=primitives, steps=args.steps, backend={"category": category},
+                                               progress=False, out=args.out / label.replace(" ", "_"), resume=True)
+        except ValueError as exc:  # the folder holds another code version's episodes
+            sys.exit(f"funnel_table: {exc}")
+        summary = evaluate.summarise(results)
         rows.append((label, summary))
         print(evaluate.format_table(summary, label), flush=True)
 

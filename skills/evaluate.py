@@ -8,6 +8,7 @@ with ``workers=0`` (no Ray at all; what the tests use).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import json
@@ -18,7 +19,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
@@ -84,21 +85,66 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
 
 
 def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_address: str | None = None,
-                    progress: bool = True, **episode: Any) -> list[EpisodeResult]:
-    """Every task of the file (or the first ``n``), in parallel workers."""
+                    progress: bool = True, out: Path | None = None, resume: bool = False,
+                    **episode: Any) -> list[EpisodeResult]:
+    """Every task of the file (or the first ``n``), in parallel workers.
+
+    ``out``: episodes.csv and episodes.json there are rewritten after every episode, so
+    Ctrl-C keeps what ran. ``resume``: the episodes already in ``out`` are kept and only
+    the others run, when ``out`` holds the same run (task file content, episode settings,
+    code); a folder holding another run is refused, so no table mixes two (a long table
+    can then be finished in several sittings).
+    """
     from funnels.robots.sim.tasks import load_tasks
 
     count = len(load_tasks(tasks))
     indices = list(range(count if n is None else min(n, count)))
-    results: list[EpisodeResult] = []
-    bar = _bar(progress, len(indices))
+    run = run_key(tasks, episode)
+    results = [r for r in read_results(out, run) if r.index in indices] if resume and out is not None else []
+    done = {r.index for r in results}
+    bar = _bar(progress, len(indices) - len(done))
     path = str(Path(tasks).resolve())
-    for result in _map(run_funnel_episode, [(path, i) for i in indices], workers, ray_address, episode):
+    jobs = [(path, i) for i in indices if i not in done]
+    for result in _map(run_funnel_episode, jobs, workers, ray_address, episode):
         results.append(result)
         _tick(bar, result)
+        if out is not None:
+            write_results(sorted(results, key=lambda r: r.index), out, run)
     if bar is not None:
         bar.close()
     return sorted(results, key=lambda r: r.index)
+
+
+def run_key(tasks: str, episode: dict[str, Any]) -> dict[str, Any]:
+    """What makes two evaluations the same run: the task file's content, the episode
+    settings and the code (the digest the stored reference folds are named by)."""
+    from funnels.robots.sim.reference import code_version
+
+    return {"tasks": hashlib.sha1(Path(tasks).read_bytes()).hexdigest(),
+            "episode": json.loads(json.dumps(episode, sort_keys=True, default=repr)), "code": code_version()}
+
+
+def read_results(out: Path, run: dict[str, Any]) -> list[EpisodeResult]:
+    """The episodes ``write_results`` left in ``out`` for ``run`` (none when there are none).
+
+    Raises:
+        ValueError: ``out`` holds another run's episodes, or an unreadable file.
+    """
+    path = Path(out) / "episodes.json"
+    if not path.exists():
+        return []
+    try:
+        stored = json.loads(path.read_text())
+        episodes = [EpisodeResult(**e) for e in stored["episodes"]]
+        stored_run = stored["run"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: not an episodes file of this version ({type(exc).__name__}: {exc}); "
+                         "use another output folder") from None
+    differ = [k for k in run if stored_run.get(k) != run[k]]
+    if differ:
+        raise ValueError(f"{path}: holds another run (its {', '.join(differ)} differ from this one's); "
+                         "use another output folder to start afresh")
+    return episodes
 
 
 def summarise(results: Sequence[EpisodeResult]) -> dict[str, dict[str, tuple[float, float]]]:
@@ -132,18 +178,21 @@ def format_table(summary: dict[str, dict[str, tuple[float, float]]], label: str)
     return "\n".join(lines)
 
 
-def write_results(results: Sequence[EpisodeResult], out: Path) -> tuple[Path, Path]:
-    """Per-episode CSV (final and best rows) and the whole history as JSON."""
+def write_results(results: Sequence[EpisodeResult], out: Path,
+                  run: dict[str, Any] | None = None) -> tuple[Path, Path]:
+    """Per-episode CSV (final and best rows) and the whole history as JSON, with the
+    :func:`run_key` it belongs to; each file is replaced whole (never half-written)."""
     out.mkdir(parents=True, exist_ok=True)
     csv_path, json_path = out / "episodes.csv", out / "episodes.json"
-    with csv_path.open("w", newline="") as fh:
+    with _replacing(csv_path) as fh:
         writer = csv.writer(fh)
         writer.writerow(["task", "which", *COLUMNS, "steps", "wall_s", "error"])
         for r in results:
             for which, row in (("final", r.final()), ("best", r.best())):
                 writer.writerow([r.index, which, *(row.get(c, "") for c in (*COLUMNS, "steps")), f"{r.wall:.1f}",
                                  r.error])
-    json_path.write_text(json.dumps([r.__dict__ for r in results], indent=1, default=float))
+    with _replacing(json_path) as fh:
+        fh.write(json.dumps({"run": run or {}, "episodes": [r.__dict__ for r in results]}, indent=1, default=float))
     return csv_path, json_path
 
 
@@ -543,11 +592,22 @@ def write_fold_results(results: Sequence[FoldResult], out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     path = out / "folds.csv"
     names = list(FoldResult.__dataclass_fields__)
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as fh:
+    with _replacing(path) as fh:
         writer = csv.writer(fh)
         writer.writerow(names)
         for r in results:
             writer.writerow([getattr(r, k) for k in names])
-    os.replace(tmp, path)  # never a half-written table
     return path
+
+
+@contextlib.contextmanager
+def _replacing(path: Path) -> Iterator[Any]:
+    """A text file written beside ``path`` and moved over it when complete: a table is
+    whole or as it was, never half-written (Ctrl-C, a full disk)."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with tmp.open("w", newline="") as fh:
+            yield fh
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -120,3 +120,43 @@ def test_unknown_policy_is_a_tree_error(tmp_path: Path) -> None:
     path = tree(tmp_path, "name: t\nroot: {canonicalize_align: {policy: oracle}}\n")
     with pytest.raises(TreeError, match="'canonicalize_align.policy' expects a policy name"):
         load_tree(path)
+
+
+def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path: Path, monkeypatch) -> None:
+    """`funnels eval funnel --out DIR --resume` (and bench/funnel_table.py): the episodes
+    are saved as each finishes, so Ctrl-C keeps them; a resumed run runs only the others,
+    and refuses a folder of another run rather than mixing two in one table."""
+    from funnels.robots.sim.tasks import make_task, save_tasks
+    from funnels.robots.sim.world import SimWorld
+    from funnels.skills import evaluate
+
+    world = SimWorld()
+    try:
+        tasks = str(save_tasks([make_task("shirt", "canonical", i, i, world=world, vertex_budget=240)
+                                for i in range(3)], tmp_path / "tasks.npz"))
+    finally:
+        world.close()
+    ran: list[int] = []
+    stop_at = [2]  # Ctrl-C while this task runs
+
+    def episode(path: str, index: int, **settings) -> evaluate.EpisodeResult:
+        if index in stop_at:
+            raise KeyboardInterrupt
+        ran.append(index)
+        return evaluate.EpisodeResult(index, [{"iou": 0.5}, {"iou": 0.6 + index / 10}], 1.0)
+
+    monkeypatch.setattr(evaluate, "run_funnel_episode", episode)
+    out = tmp_path / "row"
+    with pytest.raises(KeyboardInterrupt):
+        evaluate.evaluate_funnel(tasks, workers=0, out=out, steps=10)
+    assert ran == [0, 1] and not list(out.glob("*.tmp"))
+    with pytest.raises(ValueError, match="holds another run .*episode"):
+        evaluate.evaluate_funnel(tasks, workers=0, out=out, resume=True, steps=5)
+    stop_at.clear()
+    ran.clear()
+    results = evaluate.evaluate_funnel(tasks, workers=0, out=out, resume=True, steps=10)
+    assert ran == [2] and [r.index for r in results] == [0, 1, 2]
+    assert [r.final()["iou"] for r in results] == pytest.approx([0.6, 0.7, 0.8])
+    ran.clear()
+    evaluate.evaluate_funnel(tasks, workers=0, out=out, steps=10)  # no resume: all again
+    assert ran == [0, 1, 2]
