@@ -60,10 +60,11 @@ def main() -> None:
     for category, kind, primitives in runs:
         tasks = task_file(args.tasks_dir, category, kind, args.n, args.seed)
         label = f"{category} {kind} {primitives}"
+        print(f"row {label}: {args.n} tasks, {args.steps} steps", flush=True)
         try:
             results = evaluate.evaluate_funnel(tasks, workers=args.workers, policy=args.policy,
                                                primitives=primitives, steps=args.steps, backend={"category": category},
-                                               progress=False, out=args.out / label.replace(" ", "_"), resume=True)
+                                               out=args.out / label.replace(" ", "_"), resume=True)
         except ValueError as exc:  # the folder holds another code version's episodes
             sys.exit(f"funnel_table: {exc}")
         summary = evaluate.summarise(results)

@@ -197,19 +197,41 @@ def write_results(results: Sequence[EpisodeResult], out: Path,
 
 
 def _bar(enabled: bool, total: int) -> Any:
-    if not enabled or not sys.stderr.isatty():
+    if not enabled:
         return None
+    if not sys.stderr.isatty():
+        return _LineProgress(total)
     from tqdm import tqdm
 
     return tqdm(total=total, unit="episode", file=sys.stderr)
+
+
+class _LineProgress:
+    """One line per finished episode, for a log file (tqdm's redrawn bar is one endless
+    line there): count, elapsed time and what the last episode gave."""
+
+    def __init__(self, total: int) -> None:
+        self.total, self.done, self.start = total, 0, time.monotonic()
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+
+    def set_postfix_str(self, text: str) -> None:
+        minutes = (time.monotonic() - self.start) / 60
+        print(f"funnels eval: {self.done}/{self.total} episodes, {minutes:.1f} min: {text}", file=sys.stderr,
+              flush=True)
+
+    def close(self) -> None:
+        pass
 
 
 def _tick(bar: Any, result: EpisodeResult) -> None:
     if bar is not None:
         bar.update(1)
         if result.history:
-            bar.set_postfix_str(f"IoU {result.final()['iou']:.2f}")
-    elif result.error:
+            bar.set_postfix_str(f"task {result.index}: IoU {result.final()['iou']:.2f} after "
+                                f"{len(result.history) - 1} steps")
+    if result.error:
         print(f"funnels eval: task {result.index}: {result.error}", file=sys.stderr)
 
 
@@ -531,7 +553,8 @@ def _map(fn: Any, jobs: list[tuple], workers: int, ray_address: str | None, kwar
 def _tick_fold(bar: Any, r: FoldResult) -> None:
     if bar is not None:
         bar.update(1)
-        bar.set_postfix_str(f"task {r.index} {r.start}: {'ok' if r.success else 'failed'}")
+        outcome = f"R_unf {r.r_unf:.3f}" if not math.isnan(r.r_unf) else (r.fold_error or r.error)[:60]
+        bar.set_postfix_str(f"task {r.index} {r.start}: {'ok' if r.success else 'failed'} ({outcome})")
     if r.error:
         print(f"funnels eval: task {r.index} ({r.start}): {r.error}", file=sys.stderr)
 

@@ -122,7 +122,7 @@ def test_unknown_policy_is_a_tree_error(tmp_path: Path) -> None:
         load_tree(path)
 
 
-def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path: Path, monkeypatch) -> None:
+def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path: Path, monkeypatch, capsys) -> None:
     """`funnels eval funnel --out DIR --resume` (and bench/funnel_table.py): the episodes
     are saved as each finishes, so Ctrl-C keeps them; a resumed run runs only the others,
     and refuses a folder of another run rather than mixing two in one table."""
@@ -156,6 +156,8 @@ def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path:
     ran.clear()
     results = evaluate.evaluate_funnel(tasks, workers=0, out=out, resume=True, steps=10)
     assert ran == [2] and [r.index for r in results] == [0, 1, 2]
+    # Progress in a log file (stderr is no terminal here): one line per episode.
+    assert "funnels eval: 1/1 episodes" in capsys.readouterr().err
     assert [r.final()["iou"] for r in results] == pytest.approx([0.6, 0.7, 0.8])
     ran.clear()
     evaluate.evaluate_funnel(tasks, workers=0, out=out, steps=10)  # no resume: all again
