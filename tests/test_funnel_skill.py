@@ -126,16 +126,15 @@ def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path:
     """`funnels eval funnel --out DIR --resume` (and bench/funnel_table.py): the episodes
     are saved as each finishes, so Ctrl-C keeps them; a resumed run runs only the others,
     and refuses a folder of another run rather than mixing two in one table."""
-    from funnels.robots.sim.tasks import make_task, save_tasks
-    from funnels.robots.sim.world import SimWorld
+    from funnels.robots.sim.garments import make_garment
+    from funnels.robots.sim.tasks import Task, save_tasks
     from funnels.skills import evaluate
 
-    world = SimWorld()
-    try:
-        tasks = str(save_tasks([make_task("shirt", "canonical", i, i, world=world, vertex_budget=240)
-                                for i in range(3)], tmp_path / "tasks.npz"))
-    finally:
-        world.close()
+    # A task file with no physics behind it (the episodes are stand-ins): simulating here
+    # would change what later tests' pybullet does in this process.
+    flat = [make_garment("shirt", i).vertices for i in range(3)]
+    tasks = str(save_tasks([Task("shirt", i, "canonical", "train", v, (0.0, 0.0, 0.0), v) for i, v in enumerate(flat)],
+                           tmp_path / "tasks.npz"))
     ran: list[int] = []
     stop_at = [2]  # Ctrl-C while this task runs
 
