@@ -18,7 +18,6 @@ Prints a table and one summary line (docs/sim.md, session 9, has the numbers).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import multiprocessing as mp
 import sys
@@ -27,6 +26,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+import _shirt_tasks  # bench/, on the path when a bench runs
 
 STARTS = ("front up", "flipped")
 TREE = """name: fold_flat
@@ -77,15 +78,8 @@ def fold_one(job: tuple[str, int, str]) -> tuple[int, str, bool, float, float, s
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=4)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--tasks", default="runs/bench_tasks/shirt_hard_test_50_s0.npz",
-                        help="shirt task file (only each task's canonical garment is used)")
-    args = parser.parse_args()
-    if not Path(args.tasks).exists():
-        print(f"{args.tasks}: no such task file (make one with `funnels tasks generate --category shirt "
-              "--kind hard --split test --n 50 --out FILE`, or run bench/fold_table.py)", file=sys.stderr)
+    args = _shirt_tasks.parse(__doc__, "shirt task file (only each task's canonical garment is used)")
+    if args is None:
         return 2
     # Front up first: the flipped starts then find their task's reference stored (the same key).
     jobs = [(args.tasks, i, start) for start in STARTS for i in range(args.n)]

@@ -16,7 +16,6 @@ Prints a table and one summary line (the README's funnel section quotes it).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import multiprocessing as mp
 import sys
@@ -28,6 +27,8 @@ import numpy as np
 
 from funnels.skills import evaluate
 
+import _shirt_tasks  # bench/, on the path when a bench runs
+
 ROWS = (("one fling", "fling", 1), ("both, 5 steps", "both", 5))
 
 
@@ -37,15 +38,8 @@ def episode(job: tuple[str, str, int, str, int]) -> tuple[str, evaluate.EpisodeR
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=4)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--tasks", default="runs/bench_tasks/shirt_hard_test_50_s0.npz",
-                        help="shirt task file (each task's goal is used as its start)")
-    args = parser.parse_args()
-    if not Path(args.tasks).exists():
-        print(f"{args.tasks}: no such task file (make one with `funnels tasks generate --category shirt "
-              "--kind hard --split test --n 50 --out FILE`, or run bench/fold_table.py)", file=sys.stderr)
+    args = _shirt_tasks.parse(__doc__, "shirt task file (each task's goal is used as its start)")
+    if args is None:
         return 2
     from funnels.robots.sim.tasks import load_tasks, place, save_tasks
 
