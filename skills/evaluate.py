@@ -312,9 +312,9 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     the keypoints are found; the other rows detect keypoints wherever their start left
     the garment.
 
-    The reference fold is computed first, on the fresh backend: pybullet's results depend on what ran before in
-    the process, so a reference made after the row's own actions would differ from row to
-    row (in a fresh process it is the same every time).
+    The reference fold is computed first, on the fresh backend: pybullet's results depend
+    on what ran before in the process, so a reference made after the row's own actions
+    would differ from row to row (in a fresh process it is the same every time).
     """
     from funnels.behaviours import runner
     from funnels.behaviours.tick_log import NullLog
