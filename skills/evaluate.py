@@ -99,7 +99,7 @@ def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_a
 
     count = len(load_tasks(tasks))
     indices = list(range(count if n is None else min(n, count)))
-    run = run_key(tasks, episode)
+    run = run_key(tasks, episode) if out is not None else {}  # reads every source file: only to save
     results = [r for r in read_results(out, run) if r.index in indices] if resume and out is not None else []
     done = {r.index for r in results}
     bar = _bar(progress, len(indices) - len(done))
