@@ -964,10 +964,9 @@ def generate_dataset(
     world = None
     bar = None
     if progress:
-        from tqdm import tqdm
+        from funnels.behaviours.progress import progress_bar
 
-        bar = tqdm(total=len(plan), initial=len(done), desc=f"simulating {category} configurations",
-                   unit="cfg", file=sys.stderr)
+        bar = progress_bar(len(plan), f"simulating {category} configurations", "configuration", initial=len(done))
     try:
         for split, k in todo:
             # A fresh world per configuration: one reused over several tasks once hung in a
@@ -1200,9 +1199,9 @@ def train_keypoints(
                                                 pct_start=0.1)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from funnels.behaviours.progress import progress_bar
 
-        bar = tqdm(total=epochs, desc=f"training {category} keypoints", unit="epoch", file=sys.stderr)
+        bar = progress_bar(epochs, f"training {category} keypoints", "epoch")
     history = []
     for epoch in range(epochs):
         net.train()

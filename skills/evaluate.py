@@ -199,30 +199,9 @@ def write_results(results: Sequence[EpisodeResult], out: Path,
 def _bar(enabled: bool, total: int) -> Any:
     if not enabled:
         return None
-    if not sys.stderr.isatty():
-        return _LineProgress(total)
-    from tqdm import tqdm
+    from funnels.behaviours.progress import progress_bar
 
-    return tqdm(total=total, unit="episode", file=sys.stderr)
-
-
-class _LineProgress:
-    """One line per finished episode, for a log file (tqdm's redrawn bar is one endless
-    line there): count, elapsed time and what the last episode gave."""
-
-    def __init__(self, total: int) -> None:
-        self.total, self.done, self.start = total, 0, time.monotonic()
-
-    def update(self, n: int = 1) -> None:
-        self.done += n
-
-    def set_postfix_str(self, text: str) -> None:
-        minutes = (time.monotonic() - self.start) / 60
-        print(f"funnels eval: {self.done}/{self.total} episodes, {minutes:.1f} min: {text}", file=sys.stderr,
-              flush=True)
-
-    def close(self) -> None:
-        pass
+    return progress_bar(total, "funnels eval", "episode")
 
 
 def _tick(bar: Any, result: EpisodeResult) -> None:

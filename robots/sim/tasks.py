@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -294,10 +293,10 @@ def generate_tasks(
     tasks: list[Task] = []
     skipped: list[str] = []
     bar = None
-    if progress and sys.stderr.isatty():
-        from tqdm import tqdm
+    if progress:
+        from funnels.behaviours.progress import progress_bar
 
-        bar = tqdm(total=n, unit="task", desc=f"{kind} {category}", file=sys.stderr)
+        bar = progress_bar(n, f"generating {kind} {category} tasks", "task")
     try:
         for i, inst in enumerate(instances):
             if len(tasks) == n:
@@ -307,6 +306,7 @@ def generate_tasks(
                                        vertex_budget=vertex_budget, gen=gen, goal_pose=goal_pose))
                 if bar is not None:
                     bar.update(1)
+                    bar.set_postfix_str(f"instance {inst}")
             except (BlowUp, RuntimeError) as exc:
                 skipped.append(f"instance {inst}: {exc}")
                 warnings.warn(f"{category} instance {inst} skipped: {exc}", stacklevel=2)
