@@ -5,9 +5,10 @@ shirt tasks of the test split, then every category with both primitives. Tasks a
 generated once per (category, kind) into --tasks-dir and reused. Slow: each action is
 5-15 s of wall time here, so the defaults (20 tasks per row) take hours on 2 cores
 (about 7 for the whole table). Each row's episodes land in --out/<row>/ as they finish,
-and a run picks up where the last one in the same --out stopped (same tasks, settings and
-code; another code version is refused): the table can be finished in several sittings,
-and Ctrl-C loses at most the episodes running.
+and a run picks up where the last one in the same --out stopped (same tasks and settings;
+a finished row is kept whatever code version made it, and the table names each row's
+version; an unfinished row goes on only at its own): the table can be finished in
+several sittings, a row or more at a time, and Ctrl-C loses at most the episodes running.
 
     python bench/funnel_table.py [--n 20] [--steps 10] [--workers 2] [--policy expert]
         [--kinds hard,easy] [--categories shirt,pants,...; "" for none] [--skip-ablation]
@@ -17,6 +18,7 @@ and Ctrl-C loses at most the episodes running.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -32,6 +34,11 @@ def task_file(folder: Path, category: str, kind: str, n: int, seed: int) -> str:
         print(f"generating {n} {kind} {category} tasks -> {path}", flush=True)
         save_tasks(generate_tasks(category, kind, "test", n, seed=seed, progress=True), path)
     return str(path)
+
+
+def row_code_version(folder: Path) -> str:
+    """The code digest a row's episodes were run at (rows finished in other sittings may differ)."""
+    return json.loads((folder / "episodes.json").read_text())["run"].get("code", "?")
 
 
 def main() -> None:
@@ -68,16 +75,16 @@ def main() -> None:
         except ValueError as exc:  # the folder holds another code version's episodes
             sys.exit(f"funnel_table: {exc}")
         summary = evaluate.summarise(results)
-        rows.append((label, summary))
+        rows.append((label, summary, row_code_version(args.out / label.replace(" ", "_"))))
         print(evaluate.format_table(summary, label), flush=True)
 
     print()
-    print(f"{'row (final step)':<28}{'R_unf':>8}{'R_A':>8}{'R_C':>8}{'IoU':>8}{'Cov':>8}")
-    for label, summary in rows:
+    print(f"{'row (final step)':<28}{'R_unf':>8}{'R_A':>8}{'R_C':>8}{'IoU':>8}{'Cov':>8}  code")
+    for label, summary, code in rows:
         f = summary["final"]
         cells = "".join(f"{f[c][0]:>8.3f}" if c in f else f"{'-':>8}" for c in evaluate.COLUMNS)
-        print(f"{label:<28}{cells}")
-    both = [s["final"]["iou"][0] for label, s in rows if label.startswith("shirt hard both") and "iou" in s["final"]]
+        print(f"{label:<28}{cells}  {code[:10]}")
+    both = [s["final"]["iou"][0] for label, s, _ in rows if label.startswith("shirt hard both") and "iou" in s["final"]]
     headline = f"expert on hard shirts: final IoU {both[0]:.3f}" if both else "no hard-shirt row"
     print(f"summary: {len(rows)} rows, {args.n} tasks each, {time.monotonic() - start:.0f} s; {headline} "
           "(paper's learned policy 0.728)")

@@ -100,8 +100,11 @@ def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_a
     count = len(load_tasks(tasks))
     indices = list(range(count if n is None else min(n, count)))
     run = run_key(tasks, episode) if out is not None else {}  # reads every source file: only to save
-    results = [r for r in read_results(out, run) if r.index in indices] if resume and out is not None else []
+    results = ([r for r in read_results(out, run, finished=set(indices)) if r.index in indices]
+               if resume and out is not None else [])
     done = {r.index for r in results}
+    if resume and out is not None and done >= set(indices):
+        return sorted(results, key=lambda r: r.index)  # finished already (perhaps at an older code version)
     bar = _bar(progress, len(indices) - len(done))
     path = str(Path(tasks).resolve())
     jobs = [(path, i) for i in indices if i not in done]
@@ -124,8 +127,12 @@ def run_key(tasks: str, episode: dict[str, Any]) -> dict[str, Any]:
             "episode": json.loads(json.dumps(episode, sort_keys=True, default=repr)), "code": code_version()}
 
 
-def read_results(out: Path, run: dict[str, Any]) -> list[EpisodeResult]:
+def read_results(out: Path, run: dict[str, Any], finished: set[int] | None = None) -> list[EpisodeResult]:
     """The episodes ``write_results`` left in ``out`` for ``run`` (none when there are none).
+
+    A run holding every task of ``finished`` is returned even when its code version is
+    older: a finished row of a long table stays valid, labelled with its version, after
+    the code moves on; an unfinished one is resumed only at the version it began with.
 
     Raises:
         ValueError: ``out`` holds another run's episodes, or an unreadable file.
@@ -141,6 +148,12 @@ def read_results(out: Path, run: dict[str, Any]) -> list[EpisodeResult]:
         raise ValueError(f"{path}: not an episodes file of this version ({type(exc).__name__}: {exc}); "
                          "use another output folder") from None
     differ = [k for k in run if stored_run.get(k) != run[k]]
+    if differ == ["code"] and finished is not None and finished <= {e.index for e in episodes}:
+        return episodes
+    if differ == ["code"]:
+        raise ValueError(f"{path}: holds {len(episodes)} episodes of an unfinished run at another code version "
+                         f"({stored_run.get('code')}, this is {run['code']}); a run goes on only at the version "
+                         "it began with: use another output folder to start afresh")
     if differ:
         raise ValueError(f"{path}: holds another run (its {', '.join(differ)} differ from this one's); "
                          "use another output folder to start afresh")

@@ -161,3 +161,12 @@ def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path:
     ran.clear()
     evaluate.evaluate_funnel(tasks, workers=0, out=out, steps=10)  # no resume: all again
     assert ran == [0, 1, 2]
+    # The code moves on: a finished run is kept as it is, an unfinished one is refused.
+    from funnels.robots.sim import reference
+
+    monkeypatch.setattr(reference, "code_version", lambda: "a later version")
+    ran.clear()
+    kept = evaluate.evaluate_funnel(tasks, workers=0, out=out, resume=True, steps=10)
+    assert ran == [] and [r.final()["iou"] for r in kept] == pytest.approx([0.6, 0.7, 0.8])
+    with pytest.raises(ValueError, match="3 episodes of an unfinished run at another code version"):
+        evaluate.read_results(out, evaluate.run_key(tasks, {"steps": 10}), finished={0, 1, 2, 3})
