@@ -209,12 +209,12 @@ def write_results(results: Sequence[EpisodeResult], out: Path,
     return csv_path, json_path
 
 
-def _bar(enabled: bool, total: int) -> Any:
+def _bar(enabled: bool, total: int, desc: str = "funnels eval", unit: str = "episode") -> Any:
     if not enabled:
         return None
     from funnels.behaviours.progress import progress_bar
 
-    return progress_bar(total, "funnels eval", "episode")
+    return progress_bar(total, desc, unit)
 
 
 def _tick(bar: Any, result: EpisodeResult) -> None:
@@ -429,8 +429,13 @@ def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = F
     if episode.get("references") and len(starts) > 1:
         # One reference job per task first, so every row of a task measures against it.
         keep = {k: episode[k] for k in ("backend", "target", "references") if k in episode}
-        for _ in _map(store_reference_fold, [(path, i) for i in indices], workers, ray_address, keep):
-            pass
+        refs = _bar(progress, len(indices), "funnels eval", "reference fold")
+        for i in _map(store_reference_fold, [(path, i) for i in indices], workers, ray_address, keep):
+            if refs is not None:
+                refs.update(1)
+                refs.set_postfix_str(f"task {i}")
+        if refs is not None:
+            refs.close()
     jobs = [(path, i, s) for s in starts for i in indices]
     results: list[FoldResult] = []
     bar = _bar(progress, len(jobs))
@@ -445,7 +450,7 @@ def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = F
 
 
 def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | None = None,
-                         target: dict[str, float] | None = None, references: str) -> None:
+                         target: dict[str, float] | None = None, references: str) -> int:
     """Compute task ``index``'s reference folds in this (fresh) process and keep them in
     ``references`` for the rows; a reference that blows up is left for the rows to report."""
     from funnels.robots.base import make_backend
@@ -459,6 +464,7 @@ def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | No
         pass
     finally:
         sim.close()
+    return index
 
 
 def _task_references(sim: Any, tasks: str, index: int, target: dict[str, float],
