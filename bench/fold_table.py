@@ -7,6 +7,7 @@ take about 1.5 hours with 2 workers. Before/after-fold images land in --out/imag
 
     python bench/fold_table.py [--n 50] [--workers 2] [--policy expert] [--out runs/fold_table]
     python bench/fold_table.py --only 5,7,9 --starts funnel --out runs/fold_table_some  # some tasks again
+    python bench/fold_table.py --only 5,7,9 --starts funnel --detector truth --out runs/fold_truth  # keypoints' share
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --threshold 0.2  # re-table
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --pictures docs/img/fold_threshold.png
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --before-after 2 --pictures docs/img/fold_before_after.png
@@ -88,6 +89,8 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=50, help="tasks (the first N of a 50-task file; more: a bigger file)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--policy", default="expert")
+    parser.add_argument("--detector", default="template", choices=("template", "learned", "truth"),
+                        help="keypoint detector (truth: the sim's, to tell keypoint error from the fold's own)")
     parser.add_argument("--starts", default=",".join(evaluate.FOLD_STARTS))
     parser.add_argument("--only", help="comma-separated task indices to run instead of the first N (e.g. 5,7,9)")
     parser.add_argument("--seed", type=int, default=0)
@@ -124,7 +127,7 @@ def main() -> None:
 
     only = [int(i) for i in args.only.split(",")] if args.only else None
     results = evaluate.evaluate_fold(tasks, n=args.n, indices=only, workers=args.workers, starts=args.starts.split(","),
-                                     policy=policy_spec(args.policy), out=args.out,
+                                     policy=policy_spec(args.policy), detector=args.detector, out=args.out,
                                      images=str((args.out / "images").resolve()),
                                      references=str((args.out / "references").resolve()))
     path = args.out / "folds.csv"
