@@ -359,12 +359,14 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
             sim.start = started
         before = sim.observe()
         result.iou = measure(before, pose)["iou"]
+        used = None  # the keypoints the folds were planned from
         if funnel_row and unfolded.status != "SUCCESS":
             result.fold_error = unfolded.reason  # no keypoints after every attempt: the tree stops here
         else:
             keypoints = py_trees.blackboard.Blackboard.storage.get("/keypoints") if funnel_row else None
             fold_tree = _load_text(fold_text, "fold", overrides={"keypoints": keypoints} if funnel_row else None)
             folded = _ran(runner.run(fold_tree, sim, NullLog(), max_ticks=200_000))
+            used = py_trees.blackboard.Blackboard.storage.get("/keypoints")  # before the next tree clears it
             if folded.status != "SUCCESS":
                 result.fold_error = folded.reason
         measured = _ran(runner.run(trees["measure"], sim, NullLog(), max_ticks=1000))
@@ -374,7 +376,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         result.success = bool(fold["success"]) and not result.fold_error  # as the tree: it stops there
         result.r_unf, result.r_ca, result.flipped = fold["r_unf"], fold["r_ca"], bool(fold.get("flipped"))
         if images:
-            _save_images(Path(images), result, before.rgb, sim.observe().rgb)
+            _save_images(Path(images), result, before.rgb, sim.observe().rgb, used)
     except Exception as exc:  # one broken episode must not end the evaluation
         result.error = f"{type(exc).__name__}: {exc}"
     finally:
@@ -400,9 +402,22 @@ def _ran(result: Any) -> Any:
     return result
 
 
-def _save_images(folder: Path, r: FoldResult, before: np.ndarray, after: np.ndarray) -> None:
+def _save_images(folder: Path, r: FoldResult, before: np.ndarray, after: np.ndarray,
+                 keypoints: dict[str, Any] | None = None) -> None:
+    """Before and after the fold, and the keypoints the fold used drawn on the before image
+    (where they were detected: is a failed fold the keypoints' fault or the fold's?)."""
+    import cv2
+
     for name, rgb in (("before", before), ("after", after)):
         _save_image(folder / f"{r.index:03d}_{r.start}_{name}.png", rgb)
+    if keypoints and keypoints.get("pixels"):
+        marked = before.copy()
+        for name, (u, v) in keypoints["pixels"].items():
+            cv2.circle(marked, (int(round(u)), int(round(v))), 5, (255, 230, 0), -1)
+            label = name.replace("left_", "L ").replace("right_", "R ")
+            cv2.putText(marked, label, (int(round(u)) + 6, int(round(v)) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                        (255, 255, 255), 1, cv2.LINE_AA)
+        _save_image(folder / f"{r.index:03d}_{r.start}_keypoints.png", marked)
 
 
 def _save_image(path: Path, rgb: np.ndarray) -> None:

@@ -48,6 +48,21 @@ def test_results_round_trip_through_the_csv(tmp_path: Path) -> None:
         assert again[start] == pytest.approx(first[start], nan_ok=True)
 
 
+def test_the_table_images_show_the_keypoints_each_fold_was_planned_from(tmp_path: Path) -> None:
+    import cv2
+    import numpy as np
+
+    from funnels.skills.evaluate import _save_images
+
+    before, after = np.full((64, 64, 3), 80, np.uint8), np.full((64, 64, 3), 90, np.uint8)
+    _save_images(tmp_path, FoldResult(3, "funnel"), before, after, {"pixels": {"left_sleeve": [20.0, 30.0]}})
+    marked = cv2.imread(str(tmp_path / "003_funnel_keypoints.png"))
+    assert (marked[30, 20] != 80).any() and (marked[5, 60] == 80).all()  # a dot at (col 20, row 30) only
+    assert (cv2.imread(str(tmp_path / "003_funnel_before.png")) == 80).all()
+    _save_images(tmp_path, FoldResult(4, "crumpled"), before, after, None)  # detection failed: no keypoints
+    assert sorted(p.name for p in tmp_path.glob("004_*")) == ["004_crumpled_after.png", "004_crumpled_before.png"]
+
+
 def test_reference_folds_are_found_by_task_file_content_not_path(tmp_path: Path) -> None:
     from funnels.skills.evaluate import _reference_path
 
