@@ -128,7 +128,10 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--workers", type=int, default=2, help="parallel sim workers on Ray; 0: in this process")
     f.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
     f.add_argument("--images", action="store_true", help="also write before/after-fold camera images")
-    f.add_argument("--out", type=Path, help="results folder (default runs/eval-fold-<time>)")
+    f.add_argument("--out", type=Path, help="results folder (default runs/eval-fold-<time>), rewritten after "
+                                            "every episode")
+    f.add_argument("--resume", action="store_true", help="keep the folds already in --out (the same tasks, "
+                                                         "settings and code) and run only the others")
     f.set_defaults(func=cmd_eval_fold)
 
     p = sub.add_parser("train", help="train a learned model (funnel policy, keypoint detector)",
@@ -345,14 +348,20 @@ def cmd_eval_fold(args: argparse.Namespace) -> int:
         raise BadInput(f"{args.tasks}: not a task file ({type(exc).__name__}: {exc})") from None
     if count == 0 or (args.n is not None and args.n < 1):
         raise BadInput(f"{args.tasks}: expected at least one task, got {count if count == 0 else f'--n {args.n}'}")
+    if args.resume and args.out is None:
+        raise BadInput("--resume needs --out: the folder of the evaluation to go on with")
     out = args.out or Path("runs") / f"eval-fold-{time.strftime('%Y%m%d-%H%M%S')}"
     start = time.monotonic()
-    results = evaluate.evaluate_fold(str(args.tasks), n=args.n, workers=args.workers, ray_address=args.ray_address,
-                                     starts=starts, policy=policy_spec(args.policy), steps=args.steps,
-                                     fling_steps=args.fling_steps, funnel_attempts=args.funnel_attempts,
-                                     detector=args.detector, out=out,
-                                     images=str((out / "images").resolve()) if args.images else None,
-                                     references=str((out / "references").resolve()))
+    try:
+        results = evaluate.evaluate_fold(str(args.tasks), n=args.n, workers=args.workers,
+                                         ray_address=args.ray_address, starts=starts, policy=policy_spec(args.policy),
+                                         steps=args.steps, fling_steps=args.fling_steps,
+                                         funnel_attempts=args.funnel_attempts, detector=args.detector, out=out,
+                                         resume=args.resume,
+                                         images=str((out / "images").resolve()) if args.images else None,
+                                         references=str((out / "references").resolve()))
+    except ValueError as exc:  # --resume on a folder of another run
+        raise BadInput(str(exc)) from None
     print(evaluate.format_fold_table(evaluate.summarise_fold(results)))
     broken = [r for r in results if r.error]
     path = out / "folds.csv"

@@ -3,7 +3,10 @@ crumpled start, after fling-only unfolding, and after the full funnel (expert po
 default), on unseen hard shirt tasks of the test split.
 
 Slow: an episode row is 30-150 s of wall time on one core here, so 50 tasks x 3 rows
-take about 1.5 hours with 2 workers. Before/after-fold images land in --out/images.
+take about 1.5 hours with 2 workers. Before/after-fold images (and the keypoints the folds
+used) land in --out/images. A run goes on where the last one in the same --out stopped
+(same tasks, settings and code; a finished run is kept at any code version), so the table
+can be made in several sittings and Ctrl-C loses only the folds running.
 
     python bench/fold_table.py [--n 50] [--workers 2] [--policy expert] [--out runs/fold_table]
     python bench/fold_table.py --only 5,7,9 --starts funnel --out runs/fold_table_some  # some tasks again
@@ -126,10 +129,14 @@ def main() -> None:
     from funnels.behaviours.cli import policy_spec
 
     only = [int(i) for i in args.only.split(",")] if args.only else None
-    results = evaluate.evaluate_fold(tasks, n=args.n, indices=only, workers=args.workers, starts=args.starts.split(","),
-                                     policy=policy_spec(args.policy), detector=args.detector, out=args.out,
-                                     images=str((args.out / "images").resolve()),
-                                     references=str((args.out / "references").resolve()))
+    try:
+        results = evaluate.evaluate_fold(tasks, n=args.n, indices=only, workers=args.workers,
+                                         starts=args.starts.split(","), policy=policy_spec(args.policy),
+                                         detector=args.detector, out=args.out, resume=True,
+                                         images=str((args.out / "images").resolve()),
+                                         references=str((args.out / "references").resolve()))
+    except ValueError as exc:  # the folder holds another run, or an unfinished one at another code version
+        raise SystemExit(f"fold_table: {exc}") from None
     path = args.out / "folds.csv"
     summary = evaluate.summarise_fold(results)
     print(evaluate.format_fold_table(summary))

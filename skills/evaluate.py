@@ -123,8 +123,9 @@ def run_key(tasks: str, episode: dict[str, Any]) -> dict[str, Any]:
     settings and the code (the digest the stored reference folds are named by)."""
     from funnels.robots.sim.reference import code_version
 
+    settings = {k: v for k, v in episode.items() if k not in ("images", "references")}  # where outputs go
     return {"tasks": hashlib.sha1(Path(tasks).read_bytes()).hexdigest(),
-            "episode": json.loads(json.dumps(episode, sort_keys=True, default=repr)), "code": code_version()}
+            "episode": json.loads(json.dumps(settings, sort_keys=True, default=repr)), "code": code_version()}
 
 
 def read_results(out: Path, run: dict[str, Any], finished: set[int] | None = None) -> list[EpisodeResult]:
@@ -147,17 +148,24 @@ def read_results(out: Path, run: dict[str, Any], finished: set[int] | None = Non
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path}: not an episodes file of this version ({type(exc).__name__}: {exc}); "
                          "use another output folder") from None
-    differ = [k for k in run if stored_run.get(k) != run[k]]
-    if differ == ["code"] and finished is not None and finished <= {e.index for e in episodes}:
-        return episodes
+    check_same_run(path, stored_run, run, len(episodes),
+                   finished=finished is not None and finished <= {e.index for e in episodes})
+    return episodes
+
+
+def check_same_run(path: Path, stored: dict[str, Any], run: dict[str, Any], count: int, finished: bool) -> None:
+    """Refuse to go on with ``count`` stored episodes of ``stored`` unless it is ``run``; a
+    ``finished`` run may be of another code version (it is kept as it is)."""
+    differ = [k for k in run if stored.get(k) != run[k]]
+    if differ == ["code"] and finished:
+        return
     if differ == ["code"]:
-        raise ValueError(f"{path}: holds {len(episodes)} episodes of an unfinished run at another code version "
-                         f"({stored_run.get('code')}, this is {run['code']}); a run goes on only at the version "
+        raise ValueError(f"{path}: holds {count} episodes of an unfinished run at another code version "
+                         f"({stored.get('code')}, this is {run['code']}); a run goes on only at the version "
                          "it began with: use another output folder to start afresh")
     if differ:
         raise ValueError(f"{path}: holds another run (its {', '.join(differ)} differ from this one's); "
                          "use another output folder to start afresh")
-    return episodes
 
 
 def summarise(results: Sequence[EpisodeResult]) -> dict[str, dict[str, tuple[float, float]]]:
@@ -429,10 +437,11 @@ def _save_image(path: Path, rgb: np.ndarray) -> None:
 
 def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = FOLD_STARTS, workers: int = 2,
                   ray_address: str | None = None, progress: bool = True, out: Path | None = None,
-                  indices: Sequence[int] | None = None, **episode: Any) -> list[FoldResult]:
+                  resume: bool = False, indices: Sequence[int] | None = None, **episode: Any) -> list[FoldResult]:
     """Every task of the file (or the first ``n``, or those in ``indices``) from each start,
     in parallel workers. ``out``: folds.csv there is rewritten after every episode, so
-    Ctrl-C keeps what ran."""
+    Ctrl-C keeps what ran. ``resume``: as :func:`evaluate_funnel`'s (the run's key is in
+    ``out``/run.json)."""
     from funnels.robots.sim.tasks import load_tasks
 
     count = len(load_tasks(tasks))
@@ -441,27 +450,38 @@ def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = F
         indices = list(range(count if n is None else min(n, count)))
     elif any(not 0 <= i < count for i in indices):
         raise ValueError(f"task indices {sorted(set(indices))} are not all in {tasks} (it holds {count} tasks)")
-    if episode.get("references") and len(starts) > 1:
+    jobs = [(path, i, s) for s in starts for i in indices]
+    wanted = {job[1:] for job in jobs}
+    run = run_key(tasks, episode) if out is not None else {}
+    # Resuming keeps every row of the run stored there (other starts too), runs the missing.
+    results = _resumed_folds(Path(out), run, wanted) if resume and out is not None else []
+    done = {(r.index, r.start) for r in results}
+    jobs = [job for job in jobs if job[1:] not in done]
+    if jobs and out is not None:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        with _replacing(Path(out) / "run.json") as fh:
+            fh.write(json.dumps(run, indent=1))
+    pending = sorted({i for _, i, _ in jobs})
+    if episode.get("references") and len(starts) > 1 and pending:
         # One reference job per task first, so every row of a task measures against it.
         keep = {k: episode[k] for k in ("backend", "target", "references") if k in episode}
-        refs = _bar(progress, len(indices), "funnels eval", "reference fold")
-        for i in _map(store_reference_fold, [(path, i) for i in indices], workers, ray_address, keep):
+        refs = _bar(progress, len(pending), "funnels eval", "reference fold")
+        for i in _map(store_reference_fold, [(path, i) for i in pending], workers, ray_address, keep):
             if refs is not None:
                 refs.update(1)
                 refs.set_postfix_str(f"task {i}")
         if refs is not None:
             refs.close()
-    jobs = [(path, i, s) for s in starts for i in indices]
-    results: list[FoldResult] = []
-    bar = _bar(progress, len(jobs))
+    bar = _bar(progress, len(jobs)) if jobs else None
     for result in _map(run_fold_episode, jobs, workers, ray_address, episode):
         results.append(result)
         _tick_fold(bar, result)
         if out is not None:
-            write_fold_results(results, out)
+            write_fold_results(sorted(results, key=lambda r: (r.index, FOLD_STARTS.index(r.start))), out)
     if bar is not None:
         bar.close()
-    return sorted(results, key=lambda r: (r.index, FOLD_STARTS.index(r.start)))
+    return sorted((r for r in results if (r.index, r.start) in wanted),
+                  key=lambda r: (r.index, FOLD_STARTS.index(r.start)))
 
 
 def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | None = None,
@@ -613,6 +633,22 @@ def format_fold_table(summary: dict[str, dict[str, float]]) -> str:
                      f"{100 * s['success_ca']:>11.1f}{s['r_unf']:>8.3f}{s['r_ca']:>8.3f}{s['iou']:>7.3f}"
                      f"{100 * s['refused']:>11.1f}")
     return "\n".join(lines)
+
+
+def _resumed_folds(out: Path, run: dict[str, Any], wanted: set[tuple[int, str]]) -> list[FoldResult]:
+    """The rows already in ``out`` for ``run`` (see :func:`check_same_run`; ``wanted``: the
+    rows asked for, which a run of another code version must hold all of)."""
+    table, key = out / "folds.csv", out / "run.json"
+    if not table.exists():
+        return []
+    try:
+        stored = json.loads(key.read_text())
+        rows = read_fold_results(table)
+    except (OSError, ValueError, TypeError) as exc:
+        raise ValueError(f"{out}: not a fold evaluation of this version ({type(exc).__name__}: {exc}); "
+                         "use another output folder") from None
+    check_same_run(table, stored, run, len(rows), finished={(r.index, r.start) for r in rows} >= wanted)
+    return rows
 
 
 def read_fold_results(path: Path) -> list[FoldResult]:

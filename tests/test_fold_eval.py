@@ -225,3 +225,50 @@ def test_fold_shirt_folds_an_easy_shirt_end_to_end(tmp_path: Path) -> None:
     root = next(lane for lane in lanes if lane.endswith("_fold_shirt"))
     assert rec.ticks(root, "StateChange:state") == list(range(ticks))
     assert rec.series("/metrics/fold_r_unf", "Scalars:scalars")  # the measured fold is in the log
+
+
+def test_a_fold_table_stopped_half_way_goes_on_where_it_stopped(tmp_path: Path, monkeypatch) -> None:
+    """`funnels eval fold --out DIR --resume` (bench/fold_table.py always resumes): the rows
+    are kept as each fold finishes; a resumed run runs only the missing ones and keeps the
+    other starts' rows in the table; another run's folder is refused."""
+    from funnels.robots.sim import reference
+    from funnels.robots.sim.garments import make_garment
+    from funnels.robots.sim.tasks import Task, save_tasks
+    from funnels.skills import evaluate
+
+    # Stand-in episodes on a task file with no physics behind it (simulating here would
+    # change what later tests' pybullet does in this process).
+    flat = [make_garment("shirt", i).vertices for i in range(3)]
+    tasks = str(save_tasks([Task("shirt", i, "canonical", "train", v, (0.0, 0.0, 0.0), v) for i, v in enumerate(flat)],
+                           tmp_path / "tasks.npz"))
+    ran: list[tuple[int, str]] = []
+    stop_at = [(2, "funnel")]
+
+    def episode(path: str, index: int, start: str, **settings) -> FoldResult:
+        if (index, start) in stop_at:
+            raise KeyboardInterrupt
+        ran.append((index, start))
+        return FoldResult(index, start, success=start == "funnel", r_unf=0.1 + index / 100, r_ca=0.1)
+
+    monkeypatch.setattr(evaluate, "run_fold_episode", episode)
+    out = tmp_path / "table"
+    fold = dict(workers=0, out=out, starts=("crumpled", "funnel"), steps=10)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate.evaluate_fold(tasks, **fold)
+    assert len(ran) == 5 and len(read_fold_results(out / "folds.csv")) == 5
+    with pytest.raises(ValueError, match="holds another run .*episode"):
+        evaluate.evaluate_fold(tasks, **{**fold, "steps": 5}, resume=True)
+    stop_at.clear()
+    ran.clear()
+    results = evaluate.evaluate_fold(tasks, **fold, resume=True)
+    assert ran == [(2, "funnel")] and len(results) == 6
+    # One start of the finished run: nothing runs, and the table keeps both starts' rows.
+    ran.clear()
+    crumpled = evaluate.evaluate_fold(tasks, **{**fold, "starts": ("crumpled",)}, resume=True)
+    assert ran == [] and [r.start for r in crumpled] == ["crumpled"] * 3
+    assert len(read_fold_results(out / "folds.csv")) == 6
+    # The code moves on: the finished rows are kept; a start not run yet is refused there.
+    monkeypatch.setattr(reference, "code_version", lambda: "a later version")
+    assert len(evaluate.evaluate_fold(tasks, **fold, resume=True)) == 6 and ran == []
+    with pytest.raises(ValueError, match="unfinished run at another code version"):
+        evaluate.evaluate_fold(tasks, **{**fold, "starts": ("fling",)}, resume=True)
