@@ -295,6 +295,7 @@ class FoldResult:
     iou: float = math.nan  # of the garment when the fold began
     steps: int = 0  # unfolding actions taken
     fold_error: str = ""  # why the fold skills refused or failed ("" when they ran)
+    place_error: float = math.nan  # the last fold: farthest its let-go cloth came to rest from the release (m)
     wall: float = 0.0
     error: str = ""  # the episode itself broke (then it counts as a failure)
 
@@ -375,6 +376,8 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
             fold_tree = _load_text(fold_text, "fold", overrides={"keypoints": keypoints} if funnel_row else None)
             folded = _ran(runner.run(fold_tree, sim, NullLog(), max_ticks=200_000))
             used = py_trees.blackboard.Blackboard.storage.get("/keypoints")  # before the next tree clears it
+            placed = (getattr(sim, "last_motion_info", None) or {}).get("place_error") or {}
+            result.place_error = max(placed.values(), default=math.nan)
             if folded.status != "SUCCESS":
                 result.fold_error = folded.reason
         measured = _ran(runner.run(trees["measure"], sim, NullLog(), max_ticks=1000))
@@ -587,6 +590,8 @@ def _tick_fold(bar: Any, r: FoldResult) -> None:
     if bar is not None:
         bar.update(1)
         outcome = f"R_unf {r.r_unf:.3f}" if not math.isnan(r.r_unf) else (r.fold_error or r.error)[:60]
+        if not math.isnan(r.place_error):
+            outcome += f", placed {100 * r.place_error:.1f} cm off"
         bar.set_postfix_str(f"task {r.index} {r.start}: {'ok' if r.success else 'failed'} ({outcome})")
     if r.error:
         print(f"funnels eval: task {r.index} ({r.start}): {r.error}", file=sys.stderr)
@@ -620,18 +625,25 @@ def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None
             "iou": float(np.mean([r.iou for r in measured])) if measured else math.nan,
             "refused": float(np.mean([bool(r.fold_error) for r in rows])),
             "errors": float(sum(bool(r.error) for r in rows)),
+            "place_error": _mean_of_known([r.place_error for r in rows]),
         }
     return out
 
 
+def _mean_of_known(values: Sequence[float]) -> float:
+    known = [v for v in values if v == v]  # NaN: not measured
+    return float(np.mean(known)) if known else math.nan
+
+
 def format_fold_table(summary: dict[str, dict[str, float]]) -> str:
-    """The folding table: one row per start."""
-    head = f"{'start':<10}{'n':>5}{'success %':>16}{'by R_CA %':>11}{'R_unf':>8}{'R_CA':>8}{'IoU':>7}{'refused %':>11}"
+    """The folding table: one row per start (place cm: the last fold's place error)."""
+    head = (f"{'start':<10}{'n':>5}{'success %':>16}{'by R_CA %':>11}{'R_unf':>8}{'R_CA':>8}{'IoU':>7}"
+            f"{'refused %':>11}{'place cm':>10}")
     lines = [head]
     for start, s in summary.items():
         lines.append(f"{start:<10}{int(s['n']):>5}{100 * s['success']:>9.1f} ± {100 * s['success_se']:<4.1f}"
                      f"{100 * s['success_ca']:>11.1f}{s['r_unf']:>8.3f}{s['r_ca']:>8.3f}{s['iou']:>7.3f}"
-                     f"{100 * s['refused']:>11.1f}")
+                     f"{100 * s['refused']:>11.1f}{100 * s.get('place_error', math.nan):>10.1f}")
     return "\n".join(lines)
 
 
@@ -654,7 +666,7 @@ def _resumed_folds(out: Path, run: dict[str, Any], wanted: set[tuple[int, str]])
 def read_fold_results(path: Path) -> list[FoldResult]:
     """The rows :func:`write_fold_results` wrote (to re-summarise under another threshold)."""
     kinds = {"index": int, "steps": int, "success": lambda v: v == "True", "r_unf": float, "r_ca": float,
-             "iou": float, "wall": float, "flipped": lambda v: v == "True"}
+             "iou": float, "wall": float, "flipped": lambda v: v == "True", "place_error": float}
     with Path(path).open(newline="") as fh:
         return [FoldResult(**{k: kinds.get(k, str)(v) for k, v in row.items()}) for row in csv.DictReader(fh)]
 

@@ -124,6 +124,10 @@ def test_pick_place_moves_the_picked_vertex_to_the_place_point(backend: SimBacke
     assert run(m) is MotionStatus.SUCCESS, m.reason
     after = backend.observe().truth["vertices"][i]
     assert np.linalg.norm(after[:2] - place[:2]) < 0.03
+    # The motion reports how far the let-go cloth rests from the release (the fold table's
+    # place_error): the grasped vertices' centre, here the sleeve end and its neighbours.
+    (arm, error), = backend.last_motion_info["place_error"].items()
+    assert arm in ("left", "right") and 0.0 <= error < 0.03
 
 
 def test_unreachable_action_fails_and_nothing_moves(backend: SimBackend) -> None:

@@ -190,6 +190,8 @@ class SimMotion:
         self.ticks = 0
         self.steps = 0
         self.physics_steps = 0
+        self._placed: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # arm -> (vertex ids, release point xy)
+        self.place_error: dict[str, float] = {}  # arm -> how far (m) its vertices rest from where it let go
         self._yaw = _stroke_yaw(plan)
         backend.monitor.begin_motion(backend.world.vertices())
 
@@ -286,9 +288,17 @@ class SimMotion:
             else:
                 self.b.monitor.settled = False
         else:
+            ids = w.grasped.get(ev.arm)
+            if ids is not None:
+                self._placed[ev.arm] = (ids, self.plan.positions(ev.t)[ev.arm][:2].copy())
             w.release(ev.arm)
 
     def _finish(self) -> None:
+        # Where the cloth let go of came to rest, against where the gripper let go: a fold
+        # that slides back or drags its cloth along shows here (a diagnostic; no effect).
+        v = self.b.world.vertices()
+        self.place_error = {arm: float(np.linalg.norm(v[ids, :2].mean(axis=0) - at))
+                            for arm, (ids, at) in self._placed.items()}
         if self.missed:
             self.status = MotionStatus.FAILURE
             self.reason = f"{self.name}: grasp missed: " + "; ".join(self.missed)
@@ -306,7 +316,8 @@ class SimMotion:
 
     def info(self) -> dict[str, Any]:
         return dict(ticks=self.ticks, steps=self.steps, physics_steps=self.physics_steps,
-                    plan_time=self.plan.duration, settle_time=self.settle_time, recovered=list(self.recovered))
+                    plan_time=self.plan.duration, settle_time=self.settle_time, recovered=list(self.recovered),
+                    place_error=dict(self.place_error))
 
 
 def _stroke_yaw(plan: Plan) -> float:
