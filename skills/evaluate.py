@@ -376,10 +376,11 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
             fold_tree = _load_text(fold_text, "fold", overrides={"keypoints": keypoints} if funnel_row else None)
             folded = _ran(runner.run(fold_tree, sim, NullLog(), max_ticks=200_000))
             used = py_trees.blackboard.Blackboard.storage.get("/keypoints")  # before the next tree clears it
-            placed = (getattr(sim, "last_motion_info", None) or {}).get("place_error") or {}
-            result.place_error = max(placed.values(), default=math.nan)
             if folded.status != "SUCCESS":
                 result.fold_error = folded.reason
+            else:  # the last motion was the last fold's
+                placed = (getattr(sim, "last_motion_info", None) or {}).get("place_error") or {}
+                result.place_error = max(placed.values(), default=math.nan)
         measured = _ran(runner.run(trees["measure"], sim, NullLog(), max_ticks=1000))
         if measured.status != "SUCCESS":
             raise RuntimeError(measured.reason)
