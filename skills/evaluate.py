@@ -388,7 +388,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         result.success = bool(fold["success"]) and not result.fold_error  # as the tree: it stops there
         result.r_unf, result.r_ca, result.flipped = fold["r_unf"], fold["r_ca"], bool(fold.get("flipped"))
         if images:
-            _save_images(Path(images), result, before.rgb, sim.observe().rgb, used)
+            _save_images(Path(images), result, before.rgb, sim.observe().rgb, used, before.depth)
     except Exception as exc:  # one broken episode must not end the evaluation
         result.error = f"{type(exc).__name__}: {exc}"
     finally:
@@ -415,13 +415,18 @@ def _ran(result: Any) -> Any:
 
 
 def _save_images(folder: Path, r: FoldResult, before: np.ndarray, after: np.ndarray,
-                 keypoints: dict[str, Any] | None = None) -> None:
+                 keypoints: dict[str, Any] | None = None, depth: np.ndarray | None = None) -> None:
     """Before and after the fold, and the keypoints the fold used drawn on the before image
-    (where they were detected: is a failed fold the keypoints' fault or the fold's?)."""
+    (where they were detected: is a failed fold the keypoints' fault or the fold's?), also
+    as JSON, with the before depth image: a detector can be tried again on the same view."""
     import cv2
 
     for name, rgb in (("before", before), ("after", after)):
         _save_image(folder / f"{r.index:03d}_{r.start}_{name}.png", rgb)
+    if depth is not None:
+        np.save(folder / f"{r.index:03d}_{r.start}_before_depth.npy", depth.astype(np.float32))
+    if keypoints:
+        (folder / f"{r.index:03d}_{r.start}_keypoints.json").write_text(json.dumps(keypoints, default=float))
     if keypoints and keypoints.get("pixels"):
         marked = before.copy()
         for name, (u, v) in keypoints["pixels"].items():

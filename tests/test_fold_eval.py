@@ -49,13 +49,18 @@ def test_results_round_trip_through_the_csv(tmp_path: Path) -> None:
 
 
 def test_the_table_images_show_the_keypoints_each_fold_was_planned_from(tmp_path: Path) -> None:
+    import json
+
     import cv2
     import numpy as np
 
     from funnels.skills.evaluate import _save_images
 
     before, after = np.full((64, 64, 3), 80, np.uint8), np.full((64, 64, 3), 90, np.uint8)
-    _save_images(tmp_path, FoldResult(3, "funnel"), before, after, {"pixels": {"left_sleeve": [20.0, 30.0]}})
+    keypoints = {"pixels": {"left_sleeve": [20.0, 30.0]}, "detector": "template"}
+    _save_images(tmp_path, FoldResult(3, "funnel"), before, after, keypoints, np.full((64, 64), 1.2))
+    assert json.loads((tmp_path / "003_funnel_keypoints.json").read_text()) == keypoints
+    assert np.load(tmp_path / "003_funnel_before_depth.npy").shape == (64, 64)
     marked = cv2.imread(str(tmp_path / "003_funnel_keypoints.png"))
     assert (marked[30, 20] != 80).any() and (marked[5, 60] == 80).all()  # a dot at (col 20, row 30) only
     assert (cv2.imread(str(tmp_path / "003_funnel_before.png")) == 80).all()
