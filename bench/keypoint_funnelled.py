@@ -1,0 +1,112 @@
+"""Keypoint detectors on funnelled shirts, against the simulator's truth, per keypoint.
+
+The flat-shirt numbers of bench/keypoint_error.py are lower bounds: a funnelled shirt is
+wrinkled, its collar bunched, a sleeve sometimes folded back. This bench reads the views a
+fold table saved with the truth detector (no simulation here; a fit is ~0.5 s):
+
+    python bench/fold_table.py --n 20 --starts funnel --detector truth --out runs/fold_truth20
+    python bench/keypoint_funnelled.py runs/fold_truth20
+
+For each task, the funnelled view (``NNN_funnel_before.png`` and ``_before_depth.npy``)
+and the truth keypoints the folds were planned from (``NNN_funnel_keypoints.json``), it
+runs the template and learned detectors on the same view and prints, per keypoint, the
+mean and largest distance on the table (cm) and the mean offset along the body axis
+(+: towards the waist), then one summary line.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from funnels.perception.keypoint_model import KeypointError, KeypointModel, names_for
+from funnels.robots.base import Observation
+from funnels.robots.sim.camera import CameraConfig, make_camera
+from funnels.skills.keypoints import default_checkpoint, detect_keypoints
+
+DETECTORS = ("template", "learned")
+
+
+def views(folder: Path):
+    """(task, observation, truth points {name: (3,)}, fold succeeded) per saved funnel view."""
+    images = folder / "images"
+    outcome = {}
+    if (folder / "folds.csv").exists():
+        with (folder / "folds.csv").open() as fh:
+            outcome = {int(r["index"]): r["success"] == "True" for r in csv.DictReader(fh) if r["start"] == "funnel"}
+    for path in sorted(images.glob("*_funnel_keypoints.json")):
+        task = int(path.name[:3])
+        truth = json.loads(path.read_text())
+        if truth.get("detector") != "truth":
+            continue
+        rgb = cv2.cvtColor(cv2.imread(str(images / f"{task:03d}_funnel_before.png")), cv2.COLOR_BGR2RGB)
+        depth = np.load(images / f"{task:03d}_funnel_before_depth.npy")
+        camera = make_camera(CameraConfig(), rgb.shape[1])
+        points = {n: np.asarray(p, dtype=np.float64) for n, p in truth["points"].items()}
+        yield task, Observation(rgb, depth, camera, 0.0), points, outcome.get(task)
+
+
+def main(folder: Path) -> int:
+    names = names_for("shirt")
+    model = KeypointModel.load(default_checkpoint("shirt"), category="shirt")
+    dist = {d: {n: [] for n in names} for d in DETECTORS}
+    along = {d: {n: [] for n in names} for d in DETECTORS}
+    refused = {d: 0 for d in DETECTORS}
+    per_task = []
+    count = 0
+    for task, obs, truth, ok in views(folder):
+        count += 1
+        top = (truth["left_shoulder"] + truth["right_shoulder"]) / 2
+        bottom = (truth["left_waist"] + truth["right_waist"]) / 2
+        axis = (bottom - top)[:2] / np.linalg.norm((bottom - top)[:2])
+        row = [task, "ok" if ok else ("failed" if ok is not None else "?")]
+        for det in DETECTORS:
+            try:
+                kp = detect_keypoints(obs, detector=det, category="shirt", model=model)
+            except KeypointError as exc:
+                refused[det] += 1
+                row.append(f"refused ({exc})"[:40])
+                continue
+            found = {n: np.asarray(p) for n, p in kp["points"].items()}
+            # Sides named as seen by both; a detector that named them the other way round
+            # is compared with its pairs swapped (the folds relabel by side anyway).
+            mirror = {n: found[n.replace("left", "#").replace("right", "left").replace("#", "right")] for n in names}
+            err = {n: float(np.linalg.norm((found[n] - truth[n])[:2])) for n in names}
+            err_m = {n: float(np.linalg.norm((mirror[n] - truth[n])[:2])) for n in names}
+            if sum(err_m.values()) < sum(err.values()):
+                found, err = mirror, err_m
+            for n in names:
+                dist[det][n].append(100 * err[n])
+                along[det][n].append(100 * float((found[n] - truth[n])[:2] @ axis))
+            row.append(f"{100 * np.mean(list(err.values())):.1f}")
+        per_task.append(row)
+    if not count:
+        print(f"no truth-keypoint funnel views in {folder / 'images'} (run bench/fold_table.py with "
+              "--starts funnel --detector truth first)", file=sys.stderr)
+        return 1
+    print(f"{'task':>5} {'fold':>7} " + " ".join(f"{d + ' cm':>12}" for d in DETECTORS))
+    for row in per_task:
+        print(f"{row[0]:>5} {row[1]:>7} " + " ".join(f"{c:>12}" for c in row[2:]))
+    print()
+    print(f"{'keypoint':<16}" + "".join(f"{d + ' mean':>15}{'max':>7}{'along':>7}" for d in DETECTORS))
+    for n in names:
+        cells = ""
+        for d in DETECTORS:
+            v = dist[d][n]
+            cells += (f"{np.mean(v):>15.1f}{np.max(v):>7.1f}{np.mean(along[d][n]):>+7.1f}" if v else f"{'-':>29}")
+        print(f"{n:<16}{cells}")
+    summary = ", ".join(f"{d} {np.mean([e for v in dist[d].values() for e in v]):.1f} cm ({refused[d]} refused)"
+                        for d in DETECTORS if any(dist[d].values()))
+    print(f"keypoint error on {count} funnelled hard shirts against the truth: {summary}")
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        sys.exit(__doc__.split("\n\n")[1])
+    sys.exit(main(Path(sys.argv[1])))
