@@ -471,8 +471,10 @@ def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = F
         with _replacing(Path(out) / "run.json") as fh:
             fh.write(json.dumps(run, indent=1))
     pending = sorted({i for _, i, _ in jobs})
-    if episode.get("references") and len(starts) > 1 and pending:
-        # One reference job per task first, so every row of a task measures against it.
+    if episode.get("references") and pending:
+        # One reference job per task first, in its own process, so every row of a task
+        # measures against it, and an episode's pybullet history is the same whichever
+        # starts run beside it (one made first in the episode's own process is another history).
         keep = {k: episode[k] for k in ("backend", "target", "references") if k in episode}
         refs = _bar(progress, len(pending), "funnels eval", "reference fold")
         for i in _map(store_reference_fold, [(path, i) for i in pending], workers, ray_address, keep):
