@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from funnels.perception.keypoint_model import KeypointError, KeypointModel, names_for
+from funnels.perception.keypoint_model import KeypointError, KeypointModel, mirror_name, names_for
 from funnels.robots.base import Observation
 from funnels.robots.sim.camera import CameraConfig, make_camera
 from funnels.skills.keypoints import default_checkpoint, detect_keypoints
@@ -75,7 +75,7 @@ def main(folder: Path) -> int:
             found = {n: np.asarray(p) for n, p in kp["points"].items()}
             # Sides named as seen by both; a detector that named them the other way round
             # is compared with its pairs swapped (the folds relabel by side anyway).
-            mirror = {n: found[n.replace("left", "#").replace("right", "left").replace("#", "right")] for n in names}
+            mirror = {n: found[mirror_name(n)] for n in names}
             err = {n: float(np.linalg.norm((found[n] - truth[n])[:2])) for n in names}
             err_m = {n: float(np.linalg.norm((mirror[n] - truth[n])[:2])) for n in names}
             if sum(err_m.values()) < sum(err.values()):
