@@ -488,11 +488,15 @@ def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = F
         results.append(result)
         _tick_fold(bar, result)
         if out is not None:
-            write_fold_results(sorted(results, key=lambda r: (r.index, FOLD_STARTS.index(r.start))), out)
+            write_fold_results(sorted(results, key=_fold_order), out)
     if bar is not None:
         bar.close()
-    return sorted((r for r in results if (r.index, r.start) in wanted),
-                  key=lambda r: (r.index, FOLD_STARTS.index(r.start)))
+    return sorted((r for r in results if (r.index, r.start) in wanted), key=_fold_order)
+
+
+def _fold_order(r: FoldResult) -> tuple[int, int]:
+    """Tables list folds by task, then by start in the paper's row order."""
+    return r.index, FOLD_STARTS.index(r.start)
 
 
 def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | None = None,
