@@ -109,6 +109,8 @@ def _parser() -> argparse.ArgumentParser:
                                             "every episode")
     e.add_argument("--resume", action="store_true", help="keep the episodes already in --out (the same tasks, "
                                                          "settings and code) and run only the others")
+    e.add_argument("--images", action="store_true", help="also write each episode's final view and the "
+                                                         "simulator's keypoints on it (OUT/images)")
     e.set_defaults(func=cmd_eval_funnel)
     f = esub.add_parser("fold", help="the folding table: fold success from the crumpled start, after flings, "
                                      "after the funnel")
@@ -319,7 +321,8 @@ def cmd_eval_funnel(args: argparse.Namespace) -> int:
         results = evaluate.evaluate_funnel(str(args.tasks), n=args.n, workers=args.workers,
                                            ray_address=args.ray_address, out=out, resume=args.resume,
                                            policy=policy_spec(args.policy), primitives=args.primitives,
-                                           steps=args.steps, backend={"category": args.category})
+                                           steps=args.steps, backend={"category": args.category},
+                                           images=str((out / "images").resolve()) if args.images else None)
     except ValueError as exc:  # --resume on a folder of another run
         raise BadInput(str(exc)) from None
     summary = evaluate.summarise(results)

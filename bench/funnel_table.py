@@ -9,10 +9,15 @@ and a run picks up where the last one in the same --out stopped (same tasks and 
 a finished row is kept whatever code version made it, and the table names each row's
 version; an unfinished row goes on only at its own): the table can be finished in
 several sittings, a row or more at a time, and Ctrl-C loses at most the episodes running.
+The default --out, bench/results/funnel_table, is in the repository: the rows finished so
+far are committed with the README's table, and a new checkout prints them without running
+them again (tasks are named by their content, and generating them is deterministic).
+--images keeps each episode's final view with the simulator's keypoints
+(bench/keypoint_funnelled.py measures the keypoint detectors on them).
 
     python bench/funnel_table.py [--n 20] [--steps 10] [--workers 2] [--policy expert]
         [--kinds hard,easy] [--categories shirt,pants,...; "" for none] [--skip-ablation]
-        [--out runs/funnel_table]
+        [--out bench/results/funnel_table] [--images runs/funnel_table_images]
 """
 
 from __future__ import annotations
@@ -52,8 +57,10 @@ def main() -> None:
     parser.add_argument("--categories", default="shirt,pants,skirt,dress,jumpsuit")
     parser.add_argument("--skip-ablation", action="store_true")
     parser.add_argument("--kinds", default="hard,easy", help="task kinds of the primitive ablation")
-    parser.add_argument("--out", type=Path, default=Path("runs/funnel_table"),
+    parser.add_argument("--out", type=Path, default=Path("bench/results/funnel_table"),
                         help="one folder per row; a run goes on with the episodes already there")
+    parser.add_argument("--images", type=Path, default=Path("runs/funnel_table_images"),
+                        help="each episode's final view and true keypoints, one folder per row")
     args = parser.parse_args()
     args.tasks_dir.mkdir(parents=True, exist_ok=True)
 
@@ -67,15 +74,16 @@ def main() -> None:
     for category, kind, primitives in runs:
         tasks = task_file(args.tasks_dir, category, kind, args.n, args.seed)
         label = f"{category} {kind} {primitives}"
+        folder = label.replace(" ", "_")
         print(f"row {label}: {args.n} tasks, {args.steps} steps", flush=True)
         try:
             results = evaluate.evaluate_funnel(tasks, workers=args.workers, policy=args.policy,
                                                primitives=primitives, steps=args.steps, backend={"category": category},
-                                               out=args.out / label.replace(" ", "_"), resume=True)
+                                               out=args.out / folder, resume=True, images=str(args.images / folder))
         except ValueError as exc:  # the folder holds another code version's episodes
             sys.exit(f"funnel_table: {exc}")
         summary = evaluate.summarise(results)
-        rows.append((label, summary, row_code_version(args.out / label.replace(" ", "_"))))
+        rows.append((label, summary, row_code_version(args.out / folder)))
         print(evaluate.format_table(summary, label), flush=True)
 
     print()

@@ -1,21 +1,27 @@
 """Keypoint detectors on funnelled shirts, against the simulator's truth, per keypoint.
 
 The flat-shirt numbers of bench/keypoint_error.py are lower bounds: a funnelled shirt is
-wrinkled, its collar bunched, a sleeve sometimes folded back. This bench reads the views a
-fold table saved with the truth detector (no simulation here; a fit is ~0.5 s):
+wrinkled, its collar bunched, a sleeve sometimes folded back. This bench reads views saved
+with the simulator's keypoints (no simulation here; a fit is ~0.5 s), either a fold
+table's run with the truth detector or a funnel table's final views:
 
     python bench/fold_table.py --n 20 --starts funnel --detector truth --out runs/fold_truth20
     python bench/keypoint_funnelled.py runs/fold_truth20
+    python bench/funnel_table.py --kinds hard --categories ""     # writes runs/funnel_table_images
+    python bench/keypoint_funnelled.py runs/funnel_table_images/shirt_hard_both [--min-iou 0.75]
 
-For each task, the funnelled view (``NNN_funnel_before.png`` and ``_before_depth.npy``)
-and the truth keypoints the folds were planned from (``NNN_funnel_keypoints.json``), it
-runs the template and learned detectors on the same view and prints, per keypoint, the
-mean and largest distance on the table (cm) and the mean offset along the body axis
-(+: towards the waist), then one summary line.
+For each task, the funnelled view (fold table: ``images/NNN_funnel_before.png``,
+``_before_depth.npy`` and the keypoints the folds were planned from,
+``NNN_funnel_keypoints.json``; funnel table: ``NNN_final.png``, ``_final_depth.npy``,
+``_final_keypoints.json``), it runs the template and learned detectors on the same view and
+prints, per keypoint, the mean and largest distance on the table (cm) and the mean offset
+along the body axis (+: towards the waist), then one summary line. ``--min-iou`` keeps the
+funnel table's views whose final IoU reached it (a fold starts at 0.75).
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import sys
@@ -32,26 +38,28 @@ from funnels.skills.keypoints import default_checkpoint, detect_keypoints
 DETECTORS = ("template", "learned")
 
 
-def views(folder: Path):
-    """(task, observation, truth points {name: (3,)}, fold succeeded) per saved funnel view."""
-    images = folder / "images"
+def views(folder: Path, min_iou: float = 0.0):
+    """(task, observation, truth points {name: (3,)}, fold succeeded or None) per saved
+    funnelled view with the simulator's keypoints."""
     outcome = {}
     if (folder / "folds.csv").exists():
         with (folder / "folds.csv").open() as fh:
             outcome = {int(r["index"]): r["success"] == "True" for r in csv.DictReader(fh) if r["start"] == "funnel"}
-    for path in sorted(images.glob("*_funnel_keypoints.json")):
+    saved = [(p, "funnel_before", "funnel_before_depth") for p in sorted((folder / "images").glob("*_funnel_keypoints.json"))]
+    saved += [(p, "final", "final_depth") for p in sorted(folder.glob("*_final_keypoints.json"))]
+    for path, image, depth_name in saved:
         task = int(path.name[:3])
         truth = json.loads(path.read_text())
-        if truth.get("detector") != "truth":
+        if truth.get("detector") != "truth" or truth.get("metrics", {}).get("iou", 1.0) < min_iou:
             continue
-        rgb = cv2.cvtColor(cv2.imread(str(images / f"{task:03d}_funnel_before.png")), cv2.COLOR_BGR2RGB)
-        depth = np.load(images / f"{task:03d}_funnel_before_depth.npy")
+        rgb = cv2.cvtColor(cv2.imread(str(path.parent / f"{task:03d}_{image}.png")), cv2.COLOR_BGR2RGB)
+        depth = np.load(path.parent / f"{task:03d}_{depth_name}.npy")
         camera = make_camera(CameraConfig(), rgb.shape[1])
         points = {n: np.asarray(p, dtype=np.float64) for n, p in truth["points"].items()}
         yield task, Observation(rgb, depth, camera, 0.0), points, outcome.get(task)
 
 
-def main(folder: Path) -> int:
+def main(folder: Path, min_iou: float = 0.0) -> int:
     names = names_for("shirt")
     model = KeypointModel.load(default_checkpoint("shirt"), category="shirt")
     dist = {d: {n: [] for n in names} for d in DETECTORS}
@@ -59,7 +67,7 @@ def main(folder: Path) -> int:
     refused = {d: 0 for d in DETECTORS}
     per_task = []
     count = 0
-    for task, obs, truth, ok in views(folder):
+    for task, obs, truth, ok in views(folder, min_iou):
         count += 1
         top = (truth["left_shoulder"] + truth["right_shoulder"]) / 2
         bottom = (truth["left_waist"] + truth["right_waist"]) / 2
@@ -86,8 +94,8 @@ def main(folder: Path) -> int:
             row.append(f"{100 * np.mean(list(err.values())):.1f}")
         per_task.append(row)
     if not count:
-        print(f"no truth-keypoint funnel views in {folder / 'images'} (run bench/fold_table.py with "
-              "--starts funnel --detector truth first)", file=sys.stderr)
+        print(f"no funnelled views with the simulator's keypoints in {folder} (run bench/fold_table.py with "
+              "--starts funnel --detector truth, or bench/funnel_table.py, first)", file=sys.stderr)
         return 1
     print(f"{'task':>5} {'fold':>7} " + " ".join(f"{d + ' cm':>12}" for d in DETECTORS))
     for row in per_task:
@@ -107,6 +115,8 @@ def main(folder: Path) -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit(__doc__.split("\n\n")[1])
-    sys.exit(main(Path(sys.argv[1])))
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("folder", type=Path, help="a fold table's --out, or a funnel table's images of one row")
+    parser.add_argument("--min-iou", type=float, default=0.0, help="funnel table: only views that reached it")
+    args = parser.parse_args()
+    sys.exit(main(args.folder, args.min_iou))

@@ -59,8 +59,12 @@ class EpisodeResult:
 
 def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primitives: str = "both",
                        steps: int = 10, backend: dict[str, Any] | None = None, stop_iou: float | None = None,
-                       target: dict[str, float] | None = None) -> EpisodeResult:
-    """One funnel episode on task ``index`` of ``tasks``, in this process."""
+                       target: dict[str, float] | None = None, images: str | None = None) -> EpisodeResult:
+    """One funnel episode on task ``index`` of ``tasks``, in this process. ``images``: a
+    folder for the final view (RGB, depth) and the simulator's keypoints on it, so a
+    keypoint detector can be measured on funnelled garments afterwards (bench/keypoint_funnelled.py)."""
+    import py_trees
+
     from funnels.behaviours import runner
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.base import make_backend
@@ -74,14 +78,28 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
     sim = make_backend("sim", backend or {})
     try:
         runner.run(built, sim, NullLog(), max_ticks=200_000)
+        history = list((py_trees.blackboard.Blackboard.storage.get("/funnel") or {}).get("history", []))
+        if images:
+            _save_final_view(Path(images), index, sim.observe(), history[-1] if history else {})
     except Exception as exc:  # one broken episode must not end the evaluation
         return EpisodeResult(index, [], time.monotonic() - start, error=f"{type(exc).__name__}: {exc}")
     finally:
         sim.close()
-    import py_trees
+    return EpisodeResult(index, history, time.monotonic() - start)
 
-    metrics = py_trees.blackboard.Blackboard.storage.get("/funnel") or {}
-    return EpisodeResult(index, list(metrics.get("history", [])), time.monotonic() - start)
+
+def _save_final_view(folder: Path, index: int, obs: Any, metrics: dict[str, Any]) -> None:
+    """``NNN_final.png``, ``NNN_final_depth.npy`` and ``NNN_final_keypoints.json`` (the
+    simulator's keypoints, unchecked: a garment left crumpled has implausible ones, and the
+    final metrics)."""
+    _save_image(folder / f"{index:03d}_final.png", obs.rgb)
+    np.save(folder / f"{index:03d}_final_depth.npy", obs.depth.astype(np.float32))
+    truth = obs.truth or {}
+    points = {name: np.asarray(p, dtype=float).tolist() for name, p in truth.get("keypoints", {}).items()}
+    pixels = {name: obs.camera.table_to_pixel(np.asarray([p]))[0].tolist() for name, p in points.items()}
+    (folder / f"{index:03d}_final_keypoints.json").write_text(json.dumps(
+        {"category": truth.get("category"), "detector": "truth", "points": points, "pixels": pixels,
+         "metrics": metrics}, default=float))
 
 
 def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_address: str | None = None,
@@ -124,8 +142,20 @@ def run_key(tasks: str, episode: dict[str, Any]) -> dict[str, Any]:
     from funnels.robots.sim.reference import code_version
 
     settings = {k: v for k, v in episode.items() if k not in ("images", "references")}  # where outputs go
-    return {"tasks": hashlib.sha1(Path(tasks).read_bytes()).hexdigest(),
+    return {"tasks": task_digest(tasks),
             "episode": json.loads(json.dumps(settings, sort_keys=True, default=repr)), "code": code_version()}
+
+
+def task_digest(tasks: str | Path) -> str:
+    """A digest of a task file's arrays (not its bytes: the zip inside an .npz stamps the
+    time it was written, so the same tasks generated again would look like others)."""
+    digest = hashlib.sha1()
+    with np.load(Path(tasks), allow_pickle=False) as z:
+        for name in sorted(z.files):
+            a = np.ascontiguousarray(z[name])
+            digest.update(f"{name} {a.dtype.str} {a.shape}".encode())
+            digest.update(a.tobytes())
+    return digest.hexdigest()
 
 
 def read_results(out: Path, run: dict[str, Any], finished: set[int] | None = None) -> list[EpisodeResult]:
@@ -552,8 +582,7 @@ def _reference_path(references: str, tasks: str, index: int, category: str, targ
     makes new references, as in the user's store)."""
     from funnels.robots.sim.reference import code_version
 
-    content = hashlib.sha1(Path(tasks).read_bytes()).hexdigest()
-    tag = hashlib.sha1(json.dumps([content, target, settings, code_version()], sort_keys=True,
+    tag = hashlib.sha1(json.dumps([task_digest(tasks), target, settings, code_version()], sort_keys=True,
                                   default=repr).encode()).hexdigest()[:10]
     return Path(references) / f"{index:03d}_{category}_{tag}.npy"
 

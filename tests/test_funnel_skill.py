@@ -6,6 +6,7 @@ import textwrap
 from pathlib import Path
 
 import py_trees
+import numpy as np
 import pytest
 
 from funnels.behaviours import runner
@@ -170,3 +171,22 @@ def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path:
     assert ran == [] and [r.final()["iou"] for r in kept] == pytest.approx([0.6, 0.7, 0.8])
     with pytest.raises(ValueError, match="3 episodes of an unfinished run at another code version"):
         evaluate.read_results(out, evaluate.run_key(tasks, {"steps": 10}), finished={0, 1, 2, 3})
+
+
+def test_a_task_file_written_again_is_the_same_run(tmp_path: Path) -> None:
+    """Runs are keyed by the tasks in the file, not its bytes (an .npz stamps the time it
+    was written): a task file generated again finds the rows finished with the first."""
+    from funnels.robots.sim.garments import make_garment
+    from funnels.robots.sim.tasks import Task, load_tasks, save_tasks
+    from funnels.skills import evaluate
+
+    v = make_garment("shirt", 0).vertices
+    first = save_tasks([Task("shirt", 0, "canonical", "train", v, (0.0, 0.0, 0.0), v)], tmp_path / "a.npz")
+    with np.load(first) as z:  # the same arrays, written another way: other bytes
+        np.savez(tmp_path / "b.npz", **{k: z[k] for k in z.files})
+    assert (tmp_path / "b.npz").read_bytes() != first.read_bytes()
+    assert evaluate.task_digest(tmp_path / "b.npz") == evaluate.task_digest(first)
+    moved = load_tasks(first)[0]
+    moved.vertices = moved.vertices + 1e-9
+    other = save_tasks([moved], tmp_path / "c.npz")
+    assert evaluate.task_digest(other) != evaluate.task_digest(first)
