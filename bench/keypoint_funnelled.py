@@ -59,7 +59,24 @@ def views(folder: Path, min_iou: float = 0.0):
         yield task, Observation(rgb, depth, camera, 0.0), points, outcome.get(task)
 
 
-def main(folder: Path, min_iou: float = 0.0) -> int:
+def draw(path: Path, obs: Observation, truth: dict, found: dict[str, dict]) -> None:
+    """The view with the true keypoints (green rings) and each detector's (filled dots)."""
+    colours = {"template": (255, 220, 0), "learned": (255, 0, 255)}
+    img = obs.rgb.copy()
+    for name, p in truth.items():
+        u, v = obs.camera.table_to_pixel(p[None])[0]
+        cv2.circle(img, (int(round(u)), int(round(v))), 7, (0, 200, 0), 2)
+    for det, points in found.items():
+        for name, p in points.items():
+            u, v = obs.camera.table_to_pixel(np.asarray(p)[None])[0]
+            cv2.circle(img, (int(round(u)), int(round(v))), 4, colours.get(det, (0, 255, 255)), -1)
+            cv2.putText(img, name.replace("left_", "L ").replace("right_", "R "), (int(u) + 6, int(v) + 4),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+
+
+def main(folder: Path, min_iou: float = 0.0, drawn: Path | None = None) -> int:
     names = names_for("shirt")
     model = KeypointModel.load(default_checkpoint("shirt"), category="shirt")
     dist = {d: {n: [] for n in names} for d in DETECTORS}
@@ -73,6 +90,7 @@ def main(folder: Path, min_iou: float = 0.0) -> int:
         bottom = (truth["left_waist"] + truth["right_waist"]) / 2
         axis = (bottom - top)[:2] / np.linalg.norm((bottom - top)[:2])
         row = [task, "ok" if ok else ("failed" if ok is not None else "?")]
+        seen = {}
         for det in DETECTORS:
             try:
                 kp = detect_keypoints(obs, detector=det, category="shirt", model=model)
@@ -92,7 +110,10 @@ def main(folder: Path, min_iou: float = 0.0) -> int:
                 dist[det][n].append(100 * err[n])
                 along[det][n].append(100 * float((found[n] - truth[n])[:2] @ axis))
             row.append(f"{100 * np.mean(list(err.values())):.1f}")
+            seen[det] = found
         per_task.append(row)
+        if drawn is not None:
+            draw(drawn / f"{task:03d}.png", obs, truth, seen)
     if not count:
         print(f"no funnelled views with the simulator's keypoints in {folder} (run bench/fold_table.py with "
               "--starts funnel --detector truth, or bench/funnel_table.py, first)", file=sys.stderr)
@@ -118,5 +139,6 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folder", type=Path, help="a fold table's --out, or a funnel table's images of one row")
     parser.add_argument("--min-iou", type=float, default=0.0, help="funnel table: only views that reached it")
+    parser.add_argument("--draw", type=Path, help="write each view with the true and detected keypoints here")
     args = parser.parse_args()
-    sys.exit(main(args.folder, args.min_iou))
+    sys.exit(main(args.folder, args.min_iou, args.draw))
