@@ -67,8 +67,10 @@ def main() -> None:
     rows: list[tuple[str, dict]] = []
     start = time.monotonic()
     kinds = [k for k in args.kinds.split(",") if k]
+    # Both primitives first (the row the other tables compare with, and the funnelled
+    # views keypoint_funnelled.py measures); the table prints the paper's order.
     runs = [] if args.skip_ablation else [("shirt", kind, prim) for kind in kinds
-                                          for prim in ("fling", "pick_place", "both")]
+                                          for prim in ("both", "fling", "pick_place")]
     shirt_hard_done = not args.skip_ablation and "hard" in kinds
     runs += [(c, "hard", "both") for c in args.categories.split(",") if c and (c != "shirt" or not shirt_hard_done)]
     for category, kind, primitives in runs:
@@ -88,7 +90,9 @@ def main() -> None:
 
     print()
     print(f"{'row (final step)':<28}{'R_unf':>8}{'R_A':>8}{'R_C':>8}{'IoU':>8}{'Cov':>8}  code")
-    for label, summary, code in rows:
+    order = {"fling": 0, "pick_place": 1, "both": 2}
+    for label, summary, code in sorted(rows, key=lambda r: (r[0].split()[0] != "shirt", r[0].split()[1] != "hard",
+                                                            order[r[0].split()[2]])):
         f = summary["final"]
         cells = "".join(f"{f[c][0]:>8.3f}" if c in f else f"{'-':>8}" for c in evaluate.COLUMNS)
         print(f"{label:<28}{cells}  {code[:10]}")
