@@ -5,8 +5,8 @@ from __future__ import annotations
 import textwrap
 from pathlib import Path
 
-import py_trees
 import numpy as np
+import py_trees
 import pytest
 
 from funnels.behaviours import runner
@@ -14,6 +14,8 @@ from funnels.behaviours.loader import load_tree
 from funnels.behaviours.tick_log import NullLog
 from funnels.robots.base import Fling, NullBackend, PrivilegedStateMissing, Pose2D
 from funnels.skills.policies.expert import ExpertPolicy
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def tree(tmp_path: Path, body: str) -> Path:
@@ -190,3 +192,30 @@ def test_a_task_file_written_again_is_the_same_run(tmp_path: Path) -> None:
     moved.vertices = moved.vertices + 1e-9
     other = save_tasks([moved], tmp_path / "c.npz")
     assert evaluate.task_digest(other) != evaluate.task_digest(first)
+
+
+def test_funnel_eval_images_are_what_keypoint_funnelled_reads(tmp_path: Path) -> None:
+    """`funnels eval funnel --images` keeps each final view with the simulator's keypoints;
+    bench/keypoint_funnelled.py reads them back (same view, same table points)."""
+    import importlib.util
+
+    from funnels.robots.base import Observation
+    from funnels.robots.sim.camera import CameraConfig, make_camera
+    from funnels.skills import evaluate
+
+    camera = make_camera(CameraConfig(), 96)
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 255, (96, 96, 3), dtype=np.uint8)
+    depth = rng.uniform(0.9, 1.0, (96, 96)).astype(np.float32)
+    keypoints = {"left_sleeve": [0.1, 0.05, 0.01], "right_sleeve": [-0.1, 0.05, 0.01]}
+    obs = Observation(rgb, depth, camera, 3.0, truth={"category": "shirt", "keypoints": keypoints})
+    evaluate._save_final_view(tmp_path, 7, obs, {"iou": 0.7})
+
+    spec = importlib.util.spec_from_file_location("keypoint_funnelled", ROOT / "bench" / "keypoint_funnelled.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    [(task, seen, truth, outcome)] = list(bench.views(tmp_path))
+    assert task == 7 and outcome is None
+    assert np.array_equal(seen.rgb, rgb) and np.array_equal(seen.depth, depth)
+    assert {n: list(p) for n, p in truth.items()} == keypoints
+    assert list(bench.views(tmp_path, min_iou=0.75)) == []  # a view short of a fold's start
