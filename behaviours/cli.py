@@ -116,8 +116,9 @@ def _parser() -> argparse.ArgumentParser:
                                      "after the funnel")
     f.add_argument("--tasks", type=Path, required=True,
                    help="task file from `funnels tasks generate` (shirt or pants: the fold follows the garment)")
-    f.add_argument("--starts", default="crumpled,fling,funnel",
-                   help="comma-separated rows: crumpled (no unfolding), fling (flings only), funnel (full)")
+    f.add_argument("--starts", default="crumpled,coverage,fling,funnel",
+                   help="comma-separated rows: crumpled (no unfolding), coverage (flings for coverage only, blind to "
+                        "the target), fling (the policy's flings only), funnel (full)")
     f.add_argument("--policy", default="expert", help="unfolding policy: expert, or value_maps:CHECKPOINT")
     f.add_argument("--steps", type=int, default=10, help="funnel actions at most (paper: 10)")
     f.add_argument("--fling-steps", type=int, default=3, help="flings at most for the fling row")

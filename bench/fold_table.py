@@ -1,9 +1,10 @@
 """The paper's folding table on our simulator: fold success of the heuristic from the
-crumpled start, after fling-only unfolding, and after the full funnel (expert policy by
-default), on unseen hard shirt tasks of the test split.
+crumpled start, after flings for coverage only (FlingBot-like), after the policy's flings
+only, and after the full funnel (expert policy by default), on unseen hard shirt tasks of
+the test split.
 
-Slow: an episode row is 30-150 s of wall time on one core here, so 50 tasks x 3 rows
-take about 1.5 hours with 2 workers. Before/after-fold images (and the keypoints the folds
+Slow: an episode row is 30-150 s of wall time on one core here, so 50 tasks x 4 rows
+take about 2 hours with 2 workers. Before/after-fold images (and the keypoints the folds
 used) land in --out/images. A run goes on where the last one in the same --out stopped
 (same tasks, settings and code; a finished run is kept at any code version), so the table
 can be made in several sittings and Ctrl-C loses only the folds running.

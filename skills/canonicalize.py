@@ -47,7 +47,8 @@ class CanonicalizeParams(BaseModel):
     target: Target = Input(Target(), description="goal pose of the garment on the table")
     until: Until = Input(Until(), description="when the garment counts as canonicalized")
     max_steps: int = Input(10, description="actions before giving up")
-    policy: str | dict[str, Any] = Field("expert", description="'expert' or {value_maps: {checkpoint: FILE}}")
+    policy: str | dict[str, Any] = Field("expert", description="'expert', 'coverage_fling' or "
+                                                                "{value_maps: {checkpoint: FILE}}")
     primitives: Literal["both", "fling", "pick_place"] = Field("both", description="primitives the policy may use")
     max_refusals: int = Field(3, ge=1, description="refused actions in a row before FAILURE")
     fling_on_retry: bool = Field(True, description="when re-run after a failure (retry), start with a fling, "

@@ -266,9 +266,15 @@ def _tick(bar: Any, result: EpisodeResult) -> None:
 
 
 # ----------------------------------------------------------------------------- folding
-FOLD_STARTS = ("crumpled", "fling", "funnel")
-"""The paper's folding table rows: the heuristic on the task's crumpled start, after
-unfolding with flings only, and after the full funnel (canonicalize-align)."""
+FOLD_STARTS = ("crumpled", "coverage", "fling", "funnel")
+"""The folding table's rows: the heuristic on the task's crumpled start, after flings for
+coverage only (FlingBot's aim: the ``coverage_fling`` policy, blind to the target), after
+the policy's flings only (the expert's are aligned to the target), and after the full
+funnel (canonicalize-align)."""
+
+COVERAGE_UNTIL = 0.85
+"""The coverage row stops flinging at this coverage (position-blind, as FlingBot's goal;
+one fling in this sim leaves 0.85-0.9), the other rows at the funnel's IoU."""
 
 RESET_TREE = """
 name: eval_reset
@@ -373,8 +379,10 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         "unfold": FUNNEL_KEYPOINTS_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until,
                                                steps=steps, policy=json.dumps(policy), detector=detector,
                                                attempts=funnel_attempts) if funnel_row else
-        FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until, steps=fling_steps,
-                           policy=json.dumps(policy), primitives="fling"),
+        FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, steps=fling_steps,
+                           until=json.dumps({"iou": None, "coverage": COVERAGE_UNTIL}) if start == "coverage" else until,
+                           policy=json.dumps("coverage_fling" if start == "coverage" else policy),
+                           primitives="fling"),
         "measure": MEASURE_TREE.format(target=json.dumps(target), category=category),
     }
     fold_text = FOLD_TREE.format(detect="" if funnel_row else DETECT.format(detector=detector), folds=folds)

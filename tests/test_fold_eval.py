@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from funnels.behaviours.cli import main
@@ -73,12 +74,12 @@ def test_reference_folds_are_found_by_task_file_content_not_path(tmp_path: Path)
 
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
-    for folder, data in (("a", b"tasks"), ("b", b"tasks")):
-        (tmp_path / folder / "t.npz").write_bytes(data)
+    np.savez(tmp_path / "a" / "t.npz", vertices=np.zeros((4, 3)))
+    np.savez_compressed(tmp_path / "b" / "t.npz", vertices=np.zeros((4, 3)))  # the same tasks, other bytes
     target = {"x": 0.0, "y": 0.0, "theta": 0.0}
     here, there = (_reference_path("refs", str(tmp_path / f / "t.npz"), 3, "shirt", target, {}) for f in "ab")
     assert here == there and here.name.startswith("003_shirt_")
-    (tmp_path / "b" / "t.npz").write_bytes(b"other tasks")
+    np.savez(tmp_path / "b" / "t.npz", vertices=np.ones((4, 3)))
     assert _reference_path("refs", str(tmp_path / "b" / "t.npz"), 3, "shirt", target, {}) != here
     assert _reference_path("refs", str(tmp_path / "a" / "t.npz"), 3, "shirt", {**target, "x": 0.1}, {}) != here
 
@@ -188,7 +189,7 @@ def test_unknown_start_is_one_line_naming_the_choices(tmp_path: Path, capsys) ->
     tasks.write_bytes(b"")
     assert main(["eval", "fold", "--tasks", str(tasks), "--starts", "crumpled,flop"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "--starts" in err and "crumpled, fling, funnel" in err and "flop" in err and len(err.splitlines()) == 1
+    assert "--starts" in err and "crumpled, coverage, fling, funnel" in err and "flop" in err and len(err.splitlines()) == 1
 
 
 def test_a_file_that_is_not_a_task_file_is_one_line_naming_it(tmp_path: Path, capsys) -> None:

@@ -219,3 +219,32 @@ def test_funnel_eval_images_are_what_keypoint_funnelled_reads(tmp_path: Path) ->
     assert np.array_equal(seen.rgb, rgb) and np.array_equal(seen.depth, depth)
     assert {n: list(p) for n, p in truth.items()} == keypoints
     assert list(bench.views(tmp_path, min_iou=0.75)) == []  # a view short of a fold's start
+
+
+def test_the_coverage_fling_stretches_the_garment_whatever_the_target() -> None:
+    """The fold table's FlingBot-like row: the coverage-only policy grasps the visible pair
+    farthest apart in the flat garment (a shirt: its sleeve ends), at least the grippers'
+    clearance apart, left grasp to the left arm, and flings the same way for any target."""
+    from funnels.robots.base import Observation
+    from funnels.robots.sim.camera import CameraConfig, make_camera, render
+    from funnels.robots.sim.garments import make_garment
+    from funnels.skills.policies import make_policy
+
+    shirt = make_garment("shirt", 3)
+    pose = Pose2D(0.05, -0.03, 2.0)  # lying turned round on the table
+    verts = pose.apply(shirt.vertices)
+    camera = make_camera(CameraConfig(), 240)
+    rgb, depth, mask = render(camera, verts, shirt.triangles, shirt.face_layer)
+    obs = Observation(rgb, depth, camera, 0.0, truth={"vertices": verts, "goal_vertices": shirt.vertices,
+                                                     "goal_pose": (0.0, 0.0, 0.0), "mask": mask})
+    policy = make_policy("coverage_fling")
+    fling = policy.act(obs, Pose2D(), primitives=("fling", "pick_place"))
+    assert isinstance(fling, Fling) and fling.left[0] < fling.right[0]
+    cuffs = verts[[shirt.keypoints["left_sleeve"], shirt.keypoints["right_sleeve"]], :2]
+    grasps = np.array([fling.left[:2], fling.right[:2]])
+    nearest = np.linalg.norm(grasps[:, None] - cuffs[None], axis=2).min(axis=1)
+    assert nearest.max() < 0.06  # at the sleeve ends
+    assert np.linalg.norm(grasps[0] - grasps[1]) >= policy.min_grasp_separation
+    assert policy.act(obs, Pose2D(0.2, 0.1, 1.0), primitives=("fling",)) == fling  # blind to the target
+    with pytest.raises(ValueError, match="only flings"):
+        policy.act(obs, Pose2D(), primitives=("pick_place",))

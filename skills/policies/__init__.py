@@ -33,6 +33,7 @@ class Policy(Protocol):
 
 _POLICIES: dict[str, str] = {
     "expert": "funnels.skills.policies.expert:ExpertPolicy",
+    "coverage_fling": "funnels.skills.policies.coverage:CoverageFlingPolicy",
     "value_maps": "funnels.skills.policies.value_maps:ValueMapPolicy",
 }
 
