@@ -27,7 +27,8 @@ class CoverageFlingPolicy(ExpertPolicy):
     Args:
         max_width: the widest grasp spacing at the top of a fling (m).
         candidates: visible vertices sampled for grasp pairs (evenly, by index).
-        tries: feasible-check budget: pairs tried, best first, before giving up.
+        tries: pairs offered to the backend's dry run, farthest apart first, no two
+            sharing a grasp vertex.
         place: where the grasp line's midpoint is released (table frame, m).
         direction: the unit (x, y) the cloth is swung towards and laid down along.
         **expert: the expert's visibility, fling height and grasp separation settings.
@@ -35,7 +36,7 @@ class CoverageFlingPolicy(ExpertPolicy):
 
     name = "coverage_fling"
 
-    def __init__(self, *, max_width: float = 0.6, candidates: int = 150, tries: int = 8,
+    def __init__(self, *, max_width: float = 0.6, candidates: int = 150, tries: int = 20,
                  place: tuple[float, float] = (0.0, 0.15), direction: tuple[float, float] = (0.0, -1.0),
                  **expert: Any) -> None:
         super().__init__(**expert)
@@ -74,12 +75,15 @@ class CoverageFlingPolicy(ExpertPolicy):
         spread = np.linalg.norm(flat[ids, None, :2] - flat[None, ids, :2], axis=2)
         apart = np.linalg.norm(verts[ids, None, :2] - verts[None, ids, :2], axis=2)
         spread[(apart < self.min_grasp_separation) | np.tri(len(ids), dtype=bool)] = -1.0
-        order = np.argsort(spread, axis=None)[::-1]
-        pairs = []
-        for flat_index in order[:max(self.tries, 1)]:
+        pairs, used = [], set()
+        for flat_index in np.argsort(spread, axis=None)[::-1]:
             a, b = np.unravel_index(flat_index, spread.shape)
-            if spread[a, b] < 0:
+            if spread[a, b] < 0 or len(pairs) == self.tries:
                 break
+            # Each pair elsewhere: a grasp out of reach has its neighbours out of reach too.
+            if a in used or b in used:
+                continue
+            used.update((a, b))
             pairs.append((int(ids[a]), int(ids[b])))
         return pairs
 
