@@ -391,10 +391,17 @@ def train_keypoints_main(argv: list[str]) -> int:
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cache", type=Path, help="dataset cache (.npz), reused when present")
+    ap.add_argument("--turn-over", type=float, default=0.0,
+                    help="share of renders turned back side up (the funnel leaves some shirts so)")
+    ap.add_argument("--recolour", type=float, default=0.0, help="share of renders with the cloth's colours changed")
     a = ap.parse_args(argv)
-    from funnels.perception.keypoint_model import train_keypoints
+    from funnels.perception.keypoint_model import Augment, train_keypoints
 
-    report = train_keypoints(a.category, a.out, n_samples=a.samples, epochs=a.epochs, seed=a.seed, cache=a.cache)
+    for name, share in (("--turn-over", a.turn_over), ("--recolour", a.recolour)):
+        if not 0.0 <= share <= 1.0:
+            raise BadInput(f"{name}: expected a share between 0 and 1, got {share}")
+    report = train_keypoints(a.category, a.out, n_samples=a.samples, epochs=a.epochs, seed=a.seed, cache=a.cache,
+                             augment=Augment(turn_over=a.turn_over, recolour=a.recolour))
     shown = {k: v for k, v in report.items() if k != "loss_history"}
     print(json.dumps(shown, indent=1, default=str))
     return EXIT_SUCCESS

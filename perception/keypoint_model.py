@@ -1028,6 +1028,11 @@ class Augment:
         mirror: probability of mirroring the garment (left and right names exchanged).
         margin: crop margins drawn uniformly in this range.
         jitter: crop centre shifted by up to this fraction of its side.
+        turn_over: probability of turning the garment over, back side up, its sides named
+            as seen (as the truth detector names them): the funnel counts a shirt lying
+            back up as canonical, and a detector that saw only fronts misses it.
+        recolour: probability of permuting the colour channels and scaling the
+            brightness by 0.7-1.3, so the network learns shapes, not one shirt's colour.
     """
 
     rotation: float = math.pi
@@ -1035,6 +1040,8 @@ class Augment:
     mirror: float = 0.5
     margin: tuple[float, float] = (1.15, 1.45)
     jitter: float = 0.06
+    turn_over: float = 0.0
+    recolour: float = 0.0
 
 
 def render_sample(
@@ -1064,12 +1071,22 @@ def render_sample(
             v[:, 0] *= -1.0
             index = {n: k for k, n in enumerate(ds.names)}
             ids = [ds.keypoint_ids[i][index[mirror_name(n)]] for n in ds.names]
+        if augment.turn_over and rng.random() < augment.turn_over:
+            # About the garment's axis: x and the layers' heights reversed, so the back
+            # layer lies on top; seen from above the sides change places.
+            v[:, 0] *= -1.0
+            v[:, 2] = v[:, 2].max() + v[:, 2].min() - v[:, 2]
+            index = {n: k for k, n in enumerate(ds.names)}
+            ids = [ids[index[mirror_name(n)]] for n in ds.names]
         theta = rng.uniform(-augment.rotation, augment.rotation)
         c, s = math.cos(theta), math.sin(theta)
         v[:, :2] = v[:, :2] @ np.array([[c, s], [-s, c]]) + rng.uniform(-augment.translation, augment.translation, 2)
         box_margin = rng.uniform(*augment.margin)
         shift = rng.uniform(-augment.jitter, augment.jitter, 2)
     rgb, _, mask = render(camera, v, ds.triangles[i], ds.face_layer[i])
+    if rng is not None and augment.recolour and rng.random() < augment.recolour:
+        cloth = rgb[mask][:, rng.permutation(3)].astype(np.float64) * rng.uniform(0.7, 1.3)
+        rgb[mask] = np.clip(cloth, 0, 255).astype(np.uint8)
     x0, y0, side = crop_box(mask, box_margin)
     box = (int(round(x0 + shift[0] * side)), int(round(y0 + shift[1] * side)), side)
     uv = camera.table_to_pixel(v[ids])

@@ -220,3 +220,39 @@ class _NoLog:
 
     def __getattr__(self, name: str):
         return lambda *args, **kwargs: None
+
+
+def test_a_training_render_turned_over_shows_the_back_with_its_sides_named_as_seen() -> None:
+    """Augment(turn_over=1): the back layer on top, and the keypoints named as the truth
+    detector names a shirt lying back up (a symmetric shirt's keypoints stay where they
+    were); Augment(recolour=1) changes the cloth's colours, not the keypoints."""
+    from funnels.perception.keypoint_model import Augment, KeypointDataset, names_for, render_sample
+    from funnels.robots.sim.camera import BACK_RGB, FRONT_RGB, TABLE_RGB, CameraConfig, make_camera
+
+    g = make_garment("shirt", 2)
+    names = names_for("shirt")
+    ds = KeypointDataset("shirt", names, vertices=[g.vertices.astype(np.float32)],
+                         triangles=[g.triangles.astype(np.int32)], face_layer=[g.face_layer.astype(np.int8)],
+                         keypoint_ids=[[int(g.keypoints[n]) for n in names]])
+    camera = make_camera(CameraConfig(), 240)
+    still = dict(rotation=0.0, translation=0.0, mirror=0.0, margin=(1.3, 1.3), jitter=0.0)
+
+    def drawn(seed: int = 0, **augment):
+        crop, _, _, uv = render_sample(ds, 0, np.random.default_rng(seed), camera=camera, resolution=64,
+                                       augment=Augment(**still, **augment))
+        cloth = crop[np.abs(crop.astype(int) - TABLE_RGB).sum(-1) > 60].astype(float)
+        return cloth, uv
+
+    def share(cloth, rgb):
+        return float((np.abs(cloth - rgb).sum(-1) < 120).mean())
+
+    front, uv_front = drawn()
+    back, uv_back = drawn(turn_over=1.0)
+    assert share(front, FRONT_RGB) > 0.8 and share(back, BACK_RGB) > 0.8
+    assert np.abs(uv_back - uv_front).max() < 4.0  # pixels of the 240 px image
+    colours = set()
+    for seed in range(6):
+        cloth, uv = drawn(seed, recolour=1.0)
+        assert np.array_equal(uv, uv_front)
+        colours.add(tuple(np.round(cloth.mean(0) / 40).astype(int)))
+    assert len(colours) >= 3
