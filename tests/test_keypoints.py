@@ -31,8 +31,8 @@ from funnels.robots.sim.tasks import make_task, place
 
 TEST_SHIRTS = seeds_for_split("shirt", "test", 2)  # unseen instances: 4 and 5
 POSES = [(0.05, -0.03, 0.4), (-0.06, 0.04, 2.6)]
-# The shipped checkpoint's worst keypoint on these two shirts measured 2.6 cm (3.1 cm over
-# 20 unseen shirts at random poses, bench/keypoint_error.py); the template's 2.3 cm.
+# The shipped checkpoint's worst keypoint on these two shirts measured 2.6 cm (session 11's,
+# trained with turned-over and recoloured renders; the one before it also 2.6); the template's 2.3 cm.
 LEARNED_TOLERANCE_M = 0.04
 
 
@@ -125,6 +125,34 @@ def test_learned_checkpoint_loads_and_predicts_within_the_measured_tolerance(sim
         obs = observe(sim, TEST_SHIRTS[k], POSES[k])
         result = detect_keypoints(obs, detector="learned", category="shirt", model=model)
         err = errors(result, obs)
+        assert max(err.values()) < LEARNED_TOLERANCE_M, err
+
+
+@needs_shipped_checkpoint
+def test_the_learned_detector_finds_a_shirt_lying_back_up() -> None:
+    """The funnel counts a shirt lying back side up as canonical (as many as half of its
+    hard shirts end so): the shipped detector must find its keypoints, named as seen
+    (the one trained on fronts only put them off the cloth on all 9 such funnelled
+    shirts of session 11's funnel table)."""
+    from funnels.perception.keypoint_model import mirror_name, names_for
+    from funnels.robots.sim.camera import CameraConfig, make_camera, render
+    from funnels.skills.keypoints import default_checkpoint, detect_keypoints
+
+    model = KeypointModel.load(default_checkpoint("shirt"), category="shirt")
+    names = names_for("shirt")
+    camera = make_camera(CameraConfig(), 480)
+    for k, (x, y, theta) in enumerate(POSES):
+        g = make_garment("shirt", TEST_SHIRTS[k])
+        v = g.vertices.copy()
+        v[:, 0] *= -1.0  # turned over about its axis: the back layer on top
+        v[:, 2] = v[:, 2].max() + v[:, 2].min() - v[:, 2] + 0.005
+        c, s = math.cos(theta), math.sin(theta)
+        v[:, :2] = v[:, :2] @ np.array([[c, s], [-s, c]]) + (x, y)
+        rgb, depth, _ = render(camera, v, g.triangles, g.face_layer)
+        truth = {mirror_name(n): v[g.keypoints[n]] for n in names}  # sides named as seen
+        found = detect_keypoints(Observation(rgb, depth, camera, 0.0), detector="learned", category="shirt",
+                                 model=model)["points"]
+        err = {n: float(np.linalg.norm((np.asarray(found[n]) - truth[n])[:2])) for n in names}
         assert max(err.values()) < LEARNED_TOLERANCE_M, err
 
 
