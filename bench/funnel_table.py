@@ -46,6 +46,12 @@ def row_code_version(folder: Path) -> str:
     return json.loads((folder / "episodes.json").read_text())["run"].get("code", "?")
 
 
+def paper_order(label: str) -> tuple[bool, bool, int]:
+    """The paper's row order: shirts first, hard before easy, fling, pick&place, both."""
+    category, kind, primitives = label.split()
+    return category != "shirt", kind != "hard", ("fling", "pick_place", "both").index(primitives)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=20, help="tasks per row")
@@ -90,9 +96,7 @@ def main() -> None:
 
     print()
     print(f"{'row (final step)':<28}{'R_unf':>8}{'R_A':>8}{'R_C':>8}{'IoU':>8}{'Cov':>8}  code")
-    order = {"fling": 0, "pick_place": 1, "both": 2}
-    for label, summary, code in sorted(rows, key=lambda r: (r[0].split()[0] != "shirt", r[0].split()[1] != "hard",
-                                                            order[r[0].split()[2]])):
+    for label, summary, code in sorted(rows, key=lambda row: paper_order(row[0])):
         f = summary["final"]
         cells = "".join(f"{f[c][0]:>8.3f}" if c in f else f"{'-':>8}" for c in evaluate.COLUMNS)
         print(f"{label:<28}{cells}  {code[:10]}")

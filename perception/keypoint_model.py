@@ -1069,15 +1069,13 @@ def render_sample(
         v[:, :2] -= centre
         if rng.random() < augment.mirror:
             v[:, 0] *= -1.0
-            index = {n: k for k, n in enumerate(ds.names)}
-            ids = [ds.keypoint_ids[i][index[mirror_name(n)]] for n in ds.names]
+            ids = _sides_swapped(ids, ds.names)
         if augment.turn_over and rng.random() < augment.turn_over:
             # About the garment's axis: x and the layers' heights reversed, so the back
             # layer lies on top; seen from above the sides change places.
             v[:, 0] *= -1.0
             v[:, 2] = v[:, 2].max() + v[:, 2].min() - v[:, 2]
-            index = {n: k for k, n in enumerate(ds.names)}
-            ids = [ids[index[mirror_name(n)]] for n in ds.names]
+            ids = _sides_swapped(ids, ds.names)
         theta = rng.uniform(-augment.rotation, augment.rotation)
         c, s = math.cos(theta), math.sin(theta)
         v[:, :2] = v[:, :2] @ np.array([[c, s], [-s, c]]) + rng.uniform(-augment.translation, augment.translation, 2)
@@ -1091,6 +1089,12 @@ def render_sample(
     box = (int(round(x0 + shift[0] * side)), int(round(y0 + shift[1] * side)), side)
     uv = camera.table_to_pixel(v[ids])
     return crop(rgb, box, resolution), to_crop(uv, box, resolution), box, uv
+
+
+def _sides_swapped(ids: Sequence[int], names: Sequence[str]) -> list[int]:
+    """Keypoint vertex ids (in ``names`` order) with every left/right pair exchanged."""
+    index = {n: k for k, n in enumerate(names)}
+    return [ids[index[mirror_name(n)]] for n in names]
 
 
 def _targets(uv: NDArray[np.float64], resolution: int, sigma: float) -> NDArray[np.float32]:

@@ -7,7 +7,7 @@ the pair farthest apart in the flat garment (stretching those two spreads the mo
 cloth), flings them as wide as ``max_width`` allows, and lays the cloth down at the
 table centre along one fixed direction, whatever the target. Which way the garment then
 points follows from the grasps alone, as with FlingBot. It only flings; the fold table's
-``coverage_fling`` row measures folds after it (paper: 19.6 % for FlingBot).
+``coverage`` row measures folds after it (paper: 19.6 % for FlingBot).
 """
 
 from __future__ import annotations
@@ -57,8 +57,7 @@ class CoverageFlingPolicy(ExpertPolicy):
         if not pairs:
             raise ValueError(f"no two visible vertices lie {self.min_grasp_separation * 100:.0f} cm apart")
         seen = {(a.left, a.right) for a in refused if isinstance(a, Fling)}
-        flings = [f for f in (self.fling(verts, flat, i, j) for i, j in pairs[:self.tries])
-                  if (f.left, f.right) not in seen]
+        flings = [f for f in (self.fling(verts, flat, i, j) for i, j in pairs) if (f.left, f.right) not in seen]
         self.last_info = {"primitive": "fling"}
         if feasible is not None:
             for fling in flings:
