@@ -40,6 +40,23 @@ def backend():
     b.close()
 
 
+@pytest.fixture(scope="module")
+def canonical_shirt(backend):
+    """The settled canonical shirt, made once: a reset puts back its stored positions."""
+    return make_task("shirt", "canonical", 0, 0, world=backend.world)
+
+
+@pytest.fixture(scope="module")
+def small_backend():
+    """A 240-vertex shirt, for tests about bookkeeping rather than cloth physics (a fold on
+    it costs half the full mesh's time)."""
+    b = SimBackend(image_size=64, vertex_budget=240)
+    task = make_task("shirt", "canonical", 0, 0, world=b.world, vertex_budget=240)
+    b.reset(task)
+    yield b, task
+    b.close()
+
+
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
 
@@ -84,10 +101,10 @@ def test_tasks_reset_to_exactly_the_stored_positions(tmp_path) -> None:
         b.close()
 
 
-def test_backend_protocol_and_defaults(backend: SimBackend) -> None:
+def test_backend_protocol_and_defaults(backend: SimBackend, canonical_shirt) -> None:
     assert isinstance(backend, Backend)
     assert make_backend("sim", {"image_size": 32}).name == "sim"
-    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+    backend.reset(canonical_shirt)
     obs = backend.observe()
     t = obs.truth
     n = len(t["vertices"])
@@ -114,8 +131,8 @@ def test_camera_mask_from_rgb_matches_the_true_mask(backend: SimBackend) -> None
         assert iou(cloth_mask_from_rgb(obs.rgb), obs.truth["mask"]) >= least, size
 
 
-def test_pick_place_moves_the_picked_vertex_to_the_place_point(backend: SimBackend) -> None:
-    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+def test_pick_place_moves_the_picked_vertex_to_the_place_point(backend: SimBackend, canonical_shirt) -> None:
+    backend.reset(canonical_shirt)
     obs = backend.observe()
     i = obs.truth["keypoint_ids"]["right_sleeve"]
     pick = obs.truth["vertices"][i]
@@ -130,8 +147,8 @@ def test_pick_place_moves_the_picked_vertex_to_the_place_point(backend: SimBacke
     assert arm in ("left", "right") and 0.0 <= error < 0.03
 
 
-def test_unreachable_action_fails_and_nothing_moves(backend: SimBackend) -> None:
-    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+def test_unreachable_action_fails_and_nothing_moves(backend: SimBackend, canonical_shirt) -> None:
+    backend.reset(canonical_shirt)
     v0, t0 = backend.world.vertices(), backend.time()
     m = backend.start(PickPlace(pick=(0.0, 0.2, 0.0), place=(0.0, 0.79, 0.0)))
     assert m.poll() is MotionStatus.FAILURE
@@ -142,8 +159,8 @@ def test_unreachable_action_fails_and_nothing_moves(backend: SimBackend) -> None
     assert backend.time() == t0
 
 
-def test_dry_run_says_what_start_would_and_moves_nothing(backend: SimBackend, monkeypatch) -> None:
-    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+def test_dry_run_says_what_start_would_and_moves_nothing(backend: SimBackend, canonical_shirt, monkeypatch) -> None:
+    backend.reset(canonical_shirt)
     v0, t0 = backend.world.vertices(), backend.time()
     far = PickPlace(pick=(0.0, 0.2, 0.0), place=(0.0, 0.79, 0.0))
     assert "reach" in backend.check(far) or "workspace" in backend.check(far)
@@ -161,10 +178,10 @@ def test_dry_run_says_what_start_would_and_moves_nothing(backend: SimBackend, mo
     assert backend.check(near) is None and solves  # another state: solved again
 
 
-def test_a_pick_place_starts_from_the_cloth_at_rest(backend: SimBackend, monkeypatch) -> None:
+def test_a_pick_place_starts_from_the_cloth_at_rest(backend: SimBackend, canonical_shirt, monkeypatch) -> None:
     """The world is rebuilt around the cloth where it lies (zero velocities) before a
     pick&place, not before a fling, and not when switched off."""
-    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+    backend.reset(canonical_shirt)
     v0 = backend.world.vertices()
     loads = []
     load = backend.world.load
@@ -179,7 +196,7 @@ def test_a_pick_place_starts_from_the_cloth_at_rest(backend: SimBackend, monkeyp
         if rest:
             np.testing.assert_array_equal(loads[0], v0)  # where it lay
         motion.cancel()
-        backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+        backend.reset(canonical_shirt)
     backend.rest_before_pick_place = True
     loads.clear()
     ids = backend.observe().truth["keypoint_ids"]
@@ -209,12 +226,12 @@ def test_expert_flings_only_what_the_arms_can_do(backend: SimBackend) -> None:
     assert isinstance(centred, Fling)  # fling only: no recentring, the backend will say why
 
 
-def test_expert_passes_over_corrections_the_arms_cannot_do(backend: SimBackend) -> None:
+def test_expert_passes_over_corrections_the_arms_cannot_do(backend: SimBackend, canonical_shirt) -> None:
     """A flat shirt 6 cm off its target: the expert's correction is a two-arm drag; when
     the dry run refuses every drag, it tries three grasps, then offers something else."""
     from funnels.skills.policies.expert import ExpertPolicy
 
-    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+    backend.reset(canonical_shirt)
     backend.world.set_vertices(backend.world.vertices() + np.array([0.06, 0.0, 0.0]))
     obs = backend.observe()
     assert isinstance(ExpertPolicy().act(obs, Pose2D()), DualPickPlace)
@@ -237,8 +254,8 @@ def test_nested_settings_from_a_tree_file_reach_the_world() -> None:
         SimBackend(world={"material": {"frictoin": 0.3}})
 
 
-def test_cancelled_fling_leaves_a_valid_state(backend: SimBackend) -> None:
-    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+def test_cancelled_fling_leaves_a_valid_state(backend: SimBackend, canonical_shirt) -> None:
+    backend.reset(canonical_shirt)
     kp = backend.observe().truth["keypoints"]
     m = backend.start(Fling(left=tuple(kp["left_shoulder"]), right=tuple(kp["right_shoulder"]),
                             direction=(0.0, -1.0), place=(0.0, 0.15)))
@@ -255,8 +272,8 @@ def test_cancelled_fling_leaves_a_valid_state(backend: SimBackend) -> None:
     assert run(home) is MotionStatus.SUCCESS, home.reason
 
 
-def test_blow_up_is_detected_and_the_last_good_state_restored(backend: SimBackend) -> None:
-    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+def test_blow_up_is_detected_and_the_last_good_state_restored(backend: SimBackend, canonical_shirt) -> None:
+    backend.reset(canonical_shirt)
     kp = backend.observe().truth["keypoints"]
     m = backend.start(PickPlace(pick=tuple(kp["left_waist"]), place=(-0.1, -0.1, 0.0), lift=0.1))
     for _ in range(12):
@@ -271,9 +288,10 @@ def test_blow_up_is_detected_and_the_last_good_state_restored(backend: SimBacken
     assert not backend.world.holding()
 
 
-def test_blow_up_after_the_release_is_undone_and_the_motion_goes_on(backend: SimBackend) -> None:
+def test_blow_up_after_the_release_is_undone_and_the_motion_goes_on(small_backend) -> None:
     """Folds blow up in their retreat (the stacked layers, not the action): once nothing is
     held, the last good state comes back and the motion ends as it would have."""
+    backend, task = small_backend
     kept = backend.fault_limits.recoveries_after_release
     try:
         # A vertex thrown 3 m up is a blow-up; the whole cloth pushed 2 m sideways is cloth
@@ -282,9 +300,9 @@ def test_blow_up_after_the_release_is_undone_and_the_motion_goes_on(backend: Sim
                                             (0, (0.0, 0.0, 3.0), MotionStatus.FAILURE),
                                             (1, (2.0, 0.0, 0.0), MotionStatus.FAILURE)):
             backend.fault_limits.recoveries_after_release = recoveries
-            backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
-            kp = backend.observe().truth["keypoints"]
-            m = backend.start(PickPlace(pick=tuple(kp["left_waist"]), place=(-0.1, -0.1, 0.0), lift=0.1))
+            backend.reset(task)
+            waist = backend.observe().truth["keypoints"]["left_waist"]
+            m = backend.start(PickPlace(pick=tuple(waist), place=(waist[0] - 0.05, waist[1], 0.0), lift=0.05))
             while m.plan.phase_at(m.t) != "retreat":
                 assert m.poll() is MotionStatus.RUNNING, m.reason
             bad = backend.world.vertices()
@@ -303,17 +321,19 @@ def test_blow_up_after_the_release_is_undone_and_the_motion_goes_on(backend: Sim
         backend.fault_limits.recoveries_after_release = kept
 
 
-def test_pick_place_steps_physics_at_the_finer_time_step(backend: SimBackend, monkeypatch) -> None:
+def test_pick_place_steps_physics_at_the_finer_time_step(small_backend, monkeypatch) -> None:
     """Folds run at time_step / pick_place_substeps (four-layer folds blew up at 1/240 s);
     other motions at the world's time step."""
     import pybullet
 
+    backend, task = small_backend
     calls = []
     real = pybullet.stepSimulation
     monkeypatch.setattr(pybullet, "stepSimulation", lambda **kw: (calls.append(1), real(**kw))[1])
-    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+    backend.reset(task)
     kp = backend.observe().truth["keypoints"]
-    for action, substeps in ((PickPlace(pick=tuple(kp["left_waist"]), place=(-0.1, -0.1, 0.0), lift=0.05), 2),
+    waist = kp["left_waist"]
+    for action, substeps in ((PickPlace(pick=tuple(waist), place=(waist[0] - 0.05, waist[1], 0.0), lift=0.05), 2),
                              (Fling(left=tuple(kp["left_shoulder"]), right=tuple(kp["right_shoulder"]),
                                     direction=(0.0, -1.0), place=(0.0, 0.15)), 1)):
         calls.clear()
@@ -442,8 +462,8 @@ def test_a_reference_from_a_fresh_process_is_kept_on_disk_for_the_same_code(monk
         b.close()
 
 
-def test_monitor_flags_non_finite_and_off_table(backend: SimBackend) -> None:
-    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+def test_monitor_flags_non_finite_and_off_table(backend: SimBackend, canonical_shirt) -> None:
+    backend.reset(canonical_shirt)
     mon = ClothMonitor(backend)
     v = backend.world.vertices()
     mon.reset(v)
@@ -459,10 +479,10 @@ def test_monitor_flags_non_finite_and_off_table(backend: SimBackend) -> None:
     assert mon.after_step(v) is None
 
 
-def test_a_motion_may_start_from_an_edge_stretched_near_the_limit(backend: SimBackend) -> None:
+def test_a_motion_may_start_from_an_edge_stretched_near_the_limit(backend: SimBackend, canonical_shirt) -> None:
     """A vertex caught between layers keeps its edges stretched after a restore: a motion
     from there is not refused at its first step, but stretching it further still is."""
-    backend.reset(make_task("shirt", "canonical", 0, 0, world=backend.world))
+    backend.reset(canonical_shirt)
     mon = ClothMonitor(backend)
     v = backend.world.vertices()
     i, j = backend.edges[0]

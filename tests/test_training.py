@@ -1,7 +1,7 @@
 """Training the funnel policy: a tiny end-to-end run, resume, replay, refusals, Ctrl-C.
 
 The sim tests share one tiny run (a compact net on 4 x 2 views of 32 px, 64 px images, a
-240-vertex shirt, cheap settles, two pre-generated tasks, episodes of 2 actions) so the
+240-vertex shirt, cheap settles, two pre-generated tasks, episodes of 1 action) so the
 whole file stays well under two minutes on 2 cores. Everything runs in process
 (``workers=0``): Ray takes longer to start than this file takes to run.
 """
@@ -47,7 +47,7 @@ TINY_POLICY = dict(variant="compact", resolution=32, rotations=[-90.0, 0.0, 90.0
 
 
 def tiny_config(tasks: Path, **overrides) -> TrainConfig:
-    base = dict(policy=TINY_POLICY, episodes=3, steps_per_episode=2, tasks=str(tasks),
+    base = dict(policy=TINY_POLICY, episodes=3, steps_per_episode=1, tasks=str(tasks),
                 sim=dict(image_size=64, vertex_budget=240, settle={"max_time": 0.3}),
                 replay=dict(min_size=1, shard_size=3), batch_size=4, updates_per_step=2, lr=1e-3,
                 workers=0, checkpoint_every=1, threads=2, seed=3)
@@ -130,7 +130,7 @@ def test_ctrl_c_mid_training_leaves_a_loadable_resumable_checkpoint(tasks, tmp_p
         return real(backend, action, max_polls)
 
     monkeypatch.setattr(training, "run_motion", interrupted)
-    cfg = tiny_config(tasks, episodes=2)
+    cfg = tiny_config(tasks, episodes=2, steps_per_episode=2)  # interrupted after its first action
     summary = train(cfg, tmp_path, progress=False)
     assert summary["interrupted"] and summary["episodes"] == 0
     loaded = load_checkpoint(tmp_path / "checkpoint.pt", cfg.value_map_config())

@@ -1,5 +1,8 @@
 """The UR5 backend on the simulated cell: simulated controllers carry the pybullet
-grippers, the calibrated camera renders the sim, and a whole tree runs through it."""
+grippers, the calibrated camera renders the sim, and a whole tree runs through it.
+
+The cloth is the 240-vertex shirt: these tests are about the path through the drivers,
+and it halves their physics time."""
 
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ def cell_config(tmp: Path):
 
 
 def test_pick_place_through_the_ur5_backend_moves_the_simulated_cloth(tmp_path: Path) -> None:
-    sim = SimBackend(kind="canonical", seed=1)
+    sim = SimBackend(kind="canonical", seed=1, vertex_budget=240)
     cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
     try:
         cell.reset()
@@ -64,7 +67,7 @@ def test_pick_place_through_the_ur5_backend_moves_the_simulated_cloth(tmp_path: 
 def test_fold_shirt_tree_runs_through_the_ur5_backend_on_simulated_arms(tmp_path: Path) -> None:
     """Every node of trees/fold_shirt.yaml runs through the UR5 backend (a canonical start,
     so the funnel converges at once and the test stays short)."""
-    sim = SimBackend(kind="canonical", seed=1)
+    sim = SimBackend(kind="canonical", seed=1, vertex_budget=240)
     cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
     py_trees.blackboard.Blackboard.storage.pop("/fold", None)  # no result left by another test
     try:
