@@ -33,7 +33,7 @@ import numpy as np
 from funnels.perception.keypoint_model import KeypointError, KeypointModel, mirror_name, names_for
 from funnels.robots.base import Observation
 from funnels.robots.sim.camera import CameraConfig, make_camera
-from funnels.skills.keypoints import default_checkpoint, detect_keypoints
+from funnels.skills.keypoints import default_checkpoint, detect_keypoints, mark_keypoints
 
 DETECTORS = ("template", "learned")
 
@@ -62,16 +62,12 @@ def views(folder: Path, min_iou: float = 0.0):
 def draw(path: Path, obs: Observation, truth: dict, found: dict[str, dict]) -> None:
     """The view with the true keypoints (green rings) and each detector's (filled dots)."""
     colours = {"template": (255, 220, 0), "learned": (255, 0, 255)}
-    img = obs.rgb.copy()
-    for name, p in truth.items():
-        u, v = obs.camera.table_to_pixel(p[None])[0]
-        cv2.circle(img, (int(round(u)), int(round(v))), 7, (0, 200, 0), 2)
+    def pixels(points: dict) -> dict:
+        return dict(zip(points, obs.camera.table_to_pixel(np.asarray(list(points.values())).reshape(-1, 3))))
+
+    img = mark_keypoints(obs.rgb.copy(), pixels(truth), (0, 200, 0), radius=7, filled=False, labels=False)
     for det, points in found.items():
-        for name, p in points.items():
-            u, v = obs.camera.table_to_pixel(np.asarray(p)[None])[0]
-            cv2.circle(img, (int(round(u)), int(round(v))), 4, colours.get(det, (0, 255, 255)), -1)
-            cv2.putText(img, name.replace("left_", "L ").replace("right_", "R "), (int(u) + 6, int(v) + 4),
-                        cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+        mark_keypoints(img, pixels(points), colours.get(det, (0, 255, 255)), radius=4, font_scale=0.35)
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 

@@ -96,7 +96,8 @@ def _save_final_view(folder: Path, index: int, obs: Any, metrics: dict[str, Any]
     np.save(folder / f"{index:03d}_final_depth.npy", obs.depth.astype(np.float32))
     truth = obs.truth or {}
     points = {name: np.asarray(p, dtype=float).tolist() for name, p in truth.get("keypoints", {}).items()}
-    pixels = {name: obs.camera.table_to_pixel(np.asarray([p]))[0].tolist() for name, p in points.items()}
+    projected = obs.camera.table_to_pixel(np.asarray(list(points.values())).reshape(-1, 3))
+    pixels = dict(zip(points, projected.tolist()))
     (folder / f"{index:03d}_final_keypoints.json").write_text(json.dumps(
         {"category": truth.get("category"), "detector": "truth", "points": points, "pixels": pixels,
          "metrics": metrics}, default=float))
@@ -373,6 +374,8 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
     folds = "\n".join(f'    - {name}: {{keypoints: "{{keypoints}}"}}' for name, _ in FOLD_SEQUENCES[category])
     until = json.dumps({"iou": stop_iou}) if stop_iou is not None else "{iou: null}"
+    if start == "coverage":  # FlingBot's row: its own target-blind policy and stopping rule
+        policy, until = "coverage_fling", json.dumps({"iou": None, "coverage": COVERAGE_UNTIL})
     funnel_row = start == "funnel"
     texts = {
         "reset": RESET_TREE.format(tasks=tasks, index=index),
@@ -380,9 +383,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
                                                steps=steps, policy=json.dumps(policy), detector=detector,
                                                attempts=funnel_attempts) if funnel_row else
         FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, steps=fling_steps,
-                           until=json.dumps({"iou": None, "coverage": COVERAGE_UNTIL}) if start == "coverage" else until,
-                           policy=json.dumps("coverage_fling" if start == "coverage" else policy),
-                           primitives="fling"),
+                           until=until, policy=json.dumps(policy), primitives="fling"),
         "measure": MEASURE_TREE.format(target=json.dumps(target), category=category),
     }
     fold_text = FOLD_TREE.format(detect="" if funnel_row else DETECT.format(detector=detector), folds=folds)
@@ -457,8 +458,6 @@ def _save_images(folder: Path, r: FoldResult, before: np.ndarray, after: np.ndar
     """Before and after the fold, and the keypoints the fold used drawn on the before image
     (where they were detected: is a failed fold the keypoints' fault or the fold's?), also
     as JSON, with the before depth image: a detector can be tried again on the same view."""
-    import cv2
-
     for name, rgb in (("before", before), ("after", after)):
         _save_image(folder / f"{r.index:03d}_{r.start}_{name}.png", rgb)
     if depth is not None:
@@ -466,13 +465,9 @@ def _save_images(folder: Path, r: FoldResult, before: np.ndarray, after: np.ndar
     if keypoints:
         (folder / f"{r.index:03d}_{r.start}_keypoints.json").write_text(json.dumps(keypoints, default=float))
     if keypoints and keypoints.get("pixels"):
-        marked = before.copy()
-        for name, (u, v) in keypoints["pixels"].items():
-            cv2.circle(marked, (int(round(u)), int(round(v))), 5, (255, 230, 0), -1)
-            label = name.replace("left_", "L ").replace("right_", "R ")
-            cv2.putText(marked, label, (int(round(u)) + 6, int(round(v)) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                        (255, 255, 255), 1, cv2.LINE_AA)
-        _save_image(folder / f"{r.index:03d}_{r.start}_keypoints.png", marked)
+        from funnels.skills.keypoints import mark_keypoints
+
+        _save_image(folder / f"{r.index:03d}_{r.start}_keypoints.png", mark_keypoints(before.copy(), keypoints["pixels"]))
 
 
 def _save_image(path: Path, rgb: np.ndarray) -> None:

@@ -280,3 +280,19 @@ def _image_normals(camera: CameraModel, fit: Any, names: tuple[str, ...], height
     z = np.full(len(xy), height)
     d = camera.table_to_pixel(np.c_[xy + 0.01 * normals, z]) - camera.table_to_pixel(np.c_[xy, z])
     return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
+def mark_keypoints(rgb: np.ndarray, pixels: dict[str, Any], colour: tuple[int, int, int] = (255, 230, 0), *,
+                   radius: int = 5, filled: bool = True, labels: bool = True, font_scale: float = 0.4) -> np.ndarray:
+    """``rgb`` with a dot per keypoint (``{name: (col, row)}``), labelled "L sleeve" etc.:
+    the one drawing of keypoints that the fold table's and the benches' images share."""
+    import cv2
+
+    for name, (u, v) in pixels.items():
+        at = (int(round(u)), int(round(v)))
+        cv2.circle(rgb, at, radius, colour, -1 if filled else 2)
+        if labels:
+            label = name.replace("left_", "L ").replace("right_", "R ")
+            cv2.putText(rgb, label, (at[0] + 6, at[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, font_scale,
+                        (255, 255, 255), 1, cv2.LINE_AA)
+    return rgb

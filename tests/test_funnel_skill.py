@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import textwrap
 from pathlib import Path
 
@@ -219,6 +220,15 @@ def test_funnel_eval_images_are_what_keypoint_funnelled_reads(tmp_path: Path) ->
     assert np.array_equal(seen.rgb, rgb) and np.array_equal(seen.depth, depth)
     assert {n: list(p) for n, p in truth.items()} == keypoints
     assert list(bench.views(tmp_path, min_iou=0.75)) == []  # a view short of a fold's start
+    saved = json.loads((tmp_path / "007_final_keypoints.json").read_text())["pixels"]
+    u, v = camera.table_to_pixel(np.array([keypoints["left_sleeve"]]))[0]
+    assert np.allclose(saved["left_sleeve"], (u, v))
+    found = {"template": {"left_sleeve": truth["left_sleeve"]}}
+    bench.draw(tmp_path / "drawn.png", seen, truth, found)  # the template's dot on the true point
+    import cv2
+
+    drawn = cv2.cvtColor(cv2.imread(str(tmp_path / "drawn.png")), cv2.COLOR_BGR2RGB)
+    assert tuple(drawn[int(round(v)), int(round(u))]) == (255, 220, 0)
 
 
 def test_the_coverage_fling_stretches_the_garment_whatever_the_target() -> None:
