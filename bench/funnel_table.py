@@ -17,7 +17,7 @@ them again (tasks are named by their content, and generating them is determinist
 
     python bench/funnel_table.py [--n 20] [--steps 10] [--workers 2] [--policy expert]
         [--kinds hard,easy] [--categories shirt,pants,...; "" for none] [--skip-ablation]
-        [--out bench/results/funnel_table] [--images runs/funnel_table_images]
+        [--out bench/results/funnel_table] [--images runs/funnel_table_images] [--set-aside-stale]
 """
 
 from __future__ import annotations
@@ -46,6 +46,16 @@ def row_code_version(folder: Path) -> str:
     return json.loads((folder / "episodes.json").read_text())["run"].get("code", "?")
 
 
+def set_aside(folder: Path) -> Path:
+    """Rename a row folder to ``<folder>.stale-<code>`` (numbered if that exists): kept, out of the table."""
+    aside = folder.with_name(f"{folder.name}.stale-{row_code_version(folder)[:10]}")
+    k = 1
+    while aside.exists():
+        k += 1
+        aside = folder.with_name(f"{folder.name}.stale-{row_code_version(folder)[:10]}-{k}")
+    return folder.rename(aside)
+
+
 def paper_order(label: str) -> tuple[bool, bool, int]:
     """The paper's row order: shirts first, hard before easy, fling, pick&place, both."""
     category, kind, primitives = label.split()
@@ -67,6 +77,9 @@ def main() -> None:
                         help="one folder per row; a run goes on with the episodes already there")
     parser.add_argument("--images", type=Path, default=Path("runs/funnel_table_images"),
                         help="each episode's final view and true keypoints, one folder per row")
+    parser.add_argument("--set-aside-stale", action="store_true",
+                        help="move an unfinished row of another code version to <row>.stale-<code> and "
+                             "run it again (without this, the table stops there and says so)")
     args = parser.parse_args()
     args.tasks_dir.mkdir(parents=True, exist_ok=True)
 
@@ -84,11 +97,18 @@ def main() -> None:
         label = f"{category} {kind} {primitives}"
         folder = label.replace(" ", "_")
         print(f"row {label}: {args.n} tasks, {args.steps} steps", flush=True)
+        settings = dict(workers=args.workers, policy=args.policy, primitives=primitives, steps=args.steps,
+                        backend={"category": category}, resume=True, images=str(args.images / folder))
         try:
-            results = evaluate.evaluate_funnel(tasks, workers=args.workers, policy=args.policy,
-                                               primitives=primitives, steps=args.steps, backend={"category": category},
-                                               out=args.out / folder, resume=True, images=str(args.images / folder))
-        except ValueError as exc:  # the folder holds another code version's episodes
+            try:
+                results = evaluate.evaluate_funnel(tasks, out=args.out / folder, **settings)
+            except evaluate.StaleRun as stale:
+                if not args.set_aside_stale:
+                    raise ValueError(f"{stale}; or pass --set-aside-stale") from None
+                aside = set_aside(args.out / folder)
+                print(f"row {label}: its unfinished episodes of another code version moved to {aside}", flush=True)
+                results = evaluate.evaluate_funnel(tasks, out=args.out / folder, **settings)
+        except ValueError as exc:  # the folder holds another run's episodes
             sys.exit(f"funnel_table: {exc}")
         summary = evaluate.summarise(results)
         rows.append((label, summary, row_code_version(args.out / folder)))

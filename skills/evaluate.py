@@ -167,6 +167,7 @@ def read_results(out: Path, run: dict[str, Any], finished: set[int] | None = Non
     the code moves on; an unfinished one is resumed only at the version it began with.
 
     Raises:
+        StaleRun: ``out`` holds an unfinished run of another code version.
         ValueError: ``out`` holds another run's episodes, or an unreadable file.
     """
     path = Path(out) / "episodes.json"
@@ -184,6 +185,15 @@ def read_results(out: Path, run: dict[str, Any], finished: set[int] | None = Non
     return episodes
 
 
+class StaleRun(ValueError):
+    """An output folder holds an unfinished run of another code version: it can only be
+    started afresh (``path`` is the episodes file)."""
+
+    def __init__(self, message: str, path: Path) -> None:
+        super().__init__(message)
+        self.path = path
+
+
 def check_same_run(path: Path, stored: dict[str, Any], run: dict[str, Any], count: int, finished: bool) -> None:
     """Refuse to go on with ``count`` stored episodes of ``stored`` unless it is ``run``; a
     ``finished`` run may be of another code version (it is kept as it is)."""
@@ -191,9 +201,9 @@ def check_same_run(path: Path, stored: dict[str, Any], run: dict[str, Any], coun
     if differ == ["code"] and finished:
         return
     if differ == ["code"]:
-        raise ValueError(f"{path}: holds {count} episodes of an unfinished run at another code version "
-                         f"({stored.get('code')}, this is {run['code']}); a run goes on only at the version "
-                         "it began with: use another output folder to start afresh")
+        raise StaleRun(f"{path}: holds {count} episodes of an unfinished run at another code version "
+                       f"({stored.get('code')}, this is {run['code']}); a run goes on only at the version "
+                       "it began with: use another output folder to start afresh", path)
     if differ:
         raise ValueError(f"{path}: holds another run (its {', '.join(differ)} differ from this one's); "
                          "use another output folder to start afresh")

@@ -176,6 +176,58 @@ def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path:
         evaluate.read_results(out, evaluate.run_key(tasks, {"steps": 10}), finished={0, 1, 2, 3})
 
 
+def test_the_funnel_table_sets_an_unfinished_row_of_older_code_aside_when_asked(tmp_path: Path, monkeypatch,
+                                                                               capsys) -> None:
+    """bench/funnel_table.py: a row left unfinished at another code version stops the
+    table with the way out; --set-aside-stale keeps those episodes in <row>.stale-<code>
+    and runs the row again."""
+    import importlib.util
+    import sys
+
+    from funnels.robots.sim import reference
+    from funnels.robots.sim.garments import make_garment
+    from funnels.robots.sim.tasks import Task, save_tasks
+    from funnels.skills import evaluate
+
+    flat = [make_garment("shirt", i).vertices for i in range(2)]
+    (tmp_path / "tasks").mkdir()
+    save_tasks([Task("shirt", i, "canonical", "train", v, (0.0, 0.0, 0.0), v) for i, v in enumerate(flat)],
+               tmp_path / "tasks" / "shirt_hard_test_2_s0.npz")
+    stop_at = [1]
+
+    def episode(path: str, index: int, **settings) -> evaluate.EpisodeResult:
+        if index in stop_at:
+            raise KeyboardInterrupt
+        return evaluate.EpisodeResult(index, [{"iou": 0.5}, {"iou": 0.7}], 1.0)
+
+    monkeypatch.setattr(evaluate, "run_funnel_episode", episode)
+    spec = importlib.util.spec_from_file_location("funnel_table", ROOT / "bench" / "funnel_table.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "table"
+
+    def table(*extra: str) -> None:
+        monkeypatch.setattr(sys, "argv", ["funnel_table.py", "--n", "2", "--workers", "0", "--kinds", "hard",
+                                          "--categories", "", "--tasks-dir", str(tmp_path / "tasks"),
+                                          "--out", str(out), "--images", str(tmp_path / "images"), *extra])
+        bench.main()
+
+    monkeypatch.setattr(reference, "code_version", lambda: "version-one")
+    with pytest.raises(KeyboardInterrupt):
+        table()  # the first row (both primitives) stops half way
+    stop_at.clear()
+    monkeypatch.setattr(reference, "code_version", lambda: "version-two")
+    with pytest.raises(SystemExit, match="unfinished run at another code version.*--set-aside-stale"):
+        table()
+    table("--set-aside-stale")
+    printed = capsys.readouterr().out
+    aside = out / "shirt_hard_both.stale-version-on"
+    assert f"moved to {aside}" in printed and printed.strip().splitlines()[-1].startswith("summary: 3 rows")
+    assert len(json.loads((aside / "episodes.json").read_text())["episodes"]) == 1  # kept, not lost
+    redone = json.loads((out / "shirt_hard_both" / "episodes.json").read_text())
+    assert redone["run"]["code"] == "version-two" and len(redone["episodes"]) == 2
+
+
 def test_a_task_file_written_again_is_the_same_run(tmp_path: Path) -> None:
     """Runs are keyed by the tasks in the file, not its bytes (an .npz stamps the time it
     was written): a task file generated again finds the rows finished with the first."""
