@@ -48,11 +48,11 @@ def row_code_version(folder: Path) -> str:
 
 def set_aside(folder: Path) -> Path:
     """Rename a row folder to ``<folder>.stale-<code>`` (numbered if that exists): kept, out of the table."""
-    aside = folder.with_name(f"{folder.name}.stale-{row_code_version(folder)[:10]}")
-    k = 1
+    stem = f"{folder.name}.stale-{row_code_version(folder)[:10]}"
+    aside, k = folder.with_name(stem), 1
     while aside.exists():
         k += 1
-        aside = folder.with_name(f"{folder.name}.stale-{row_code_version(folder)[:10]}-{k}")
+        aside = folder.with_name(f"{stem}-{k}")
     return folder.rename(aside)
 
 

@@ -62,8 +62,9 @@ def views(folder: Path, min_iou: float = 0.0):
 def draw(path: Path, obs: Observation, truth: dict, found: dict[str, dict]) -> None:
     """The view with the true keypoints (green rings) and each detector's (filled dots)."""
     colours = {"template": (255, 220, 0), "learned": (255, 0, 255)}
+
     def pixels(points: dict) -> dict:
-        return dict(zip(points, obs.camera.table_to_pixel(np.asarray(list(points.values())).reshape(-1, 3))))
+        return dict(zip(points, obs.camera.table_to_pixel(np.asarray(list(points.values()))))) if points else {}
 
     img = mark_keypoints(obs.rgb.copy(), pixels(truth), (0, 200, 0), radius=7, filled=False, labels=False)
     for det, points in found.items():

@@ -96,8 +96,7 @@ def _save_final_view(folder: Path, index: int, obs: Any, metrics: dict[str, Any]
     np.save(folder / f"{index:03d}_final_depth.npy", obs.depth.astype(np.float32))
     truth = obs.truth or {}
     points = {name: np.asarray(p, dtype=float).tolist() for name, p in truth.get("keypoints", {}).items()}
-    projected = obs.camera.table_to_pixel(np.asarray(list(points.values())).reshape(-1, 3))
-    pixels = dict(zip(points, projected.tolist()))
+    pixels = dict(zip(points, obs.camera.table_to_pixel(np.asarray(list(points.values()))).tolist())) if points else {}
     (folder / f"{index:03d}_final_keypoints.json").write_text(json.dumps(
         {"category": truth.get("category"), "detector": "truth", "points": points, "pixels": pixels,
          "metrics": metrics}, default=float))
@@ -187,11 +186,7 @@ def read_results(out: Path, run: dict[str, Any], finished: set[int] | None = Non
 
 class StaleRun(ValueError):
     """An output folder holds an unfinished run of another code version: it can only be
-    started afresh (``path`` is the episodes file)."""
-
-    def __init__(self, message: str, path: Path) -> None:
-        super().__init__(message)
-        self.path = path
+    started afresh."""
 
 
 def check_same_run(path: Path, stored: dict[str, Any], run: dict[str, Any], count: int, finished: bool) -> None:
@@ -203,7 +198,7 @@ def check_same_run(path: Path, stored: dict[str, Any], run: dict[str, Any], coun
     if differ == ["code"]:
         raise StaleRun(f"{path}: holds {count} episodes of an unfinished run at another code version "
                        f"({stored.get('code')}, this is {run['code']}); a run goes on only at the version "
-                       "it began with: use another output folder to start afresh", path)
+                       "it began with: use another output folder to start afresh")
     if differ:
         raise ValueError(f"{path}: holds another run (its {', '.join(differ)} differ from this one's); "
                          "use another output folder to start afresh")
