@@ -252,6 +252,8 @@ def test_funnel_eval_images_are_what_keypoint_funnelled_reads(tmp_path: Path) ->
     bench/keypoint_funnelled.py reads them back (same view, same table points)."""
     import importlib.util
 
+    import cv2
+
     from funnels.robots.base import Observation
     from funnels.robots.sim.camera import CameraConfig, make_camera
     from funnels.skills import evaluate
@@ -277,8 +279,6 @@ def test_funnel_eval_images_are_what_keypoint_funnelled_reads(tmp_path: Path) ->
     assert np.allclose(saved["left_sleeve"], (u, v))
     found = {"template": {"left_sleeve": truth["left_sleeve"]}}
     bench.draw(tmp_path / "drawn.png", seen, truth, found)  # the template's dot on the true point
-    import cv2
-
     drawn = cv2.cvtColor(cv2.imread(str(tmp_path / "drawn.png")), cv2.COLOR_BGR2RGB)
     assert tuple(drawn[int(round(v)), int(round(u))]) == (255, 220, 0)
 

@@ -51,10 +51,14 @@ def small_backend():
     """A 240-vertex shirt, for tests about bookkeeping rather than cloth physics (a fold on
     it costs half the full mesh's time)."""
     b = SimBackend(image_size=64, vertex_budget=240)
-    task = make_task("shirt", "canonical", 0, 0, world=b.world, vertex_budget=240)
-    b.reset(task)
-    yield b, task
+    yield b, make_task("shirt", "canonical", 0, 0, world=b.world, vertex_budget=240)
     b.close()
+
+
+def short_fold(backend: SimBackend) -> PickPlace:
+    """The left waist corner 5 cm outwards, 5 cm up: the shortest pick&place with a retreat."""
+    waist = backend.observe().truth["keypoints"]["left_waist"]
+    return PickPlace(pick=tuple(waist), place=(waist[0] - 0.05, waist[1], 0.0), lift=0.05)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -301,8 +305,7 @@ def test_blow_up_after_the_release_is_undone_and_the_motion_goes_on(small_backen
                                             (1, (2.0, 0.0, 0.0), MotionStatus.FAILURE)):
             backend.fault_limits.recoveries_after_release = recoveries
             backend.reset(task)
-            waist = backend.observe().truth["keypoints"]["left_waist"]
-            m = backend.start(PickPlace(pick=tuple(waist), place=(waist[0] - 0.05, waist[1], 0.0), lift=0.05))
+            m = backend.start(short_fold(backend))
             while m.plan.phase_at(m.t) != "retreat":
                 assert m.poll() is MotionStatus.RUNNING, m.reason
             bad = backend.world.vertices()
@@ -332,8 +335,7 @@ def test_pick_place_steps_physics_at_the_finer_time_step(small_backend, monkeypa
     monkeypatch.setattr(pybullet, "stepSimulation", lambda **kw: (calls.append(1), real(**kw))[1])
     backend.reset(task)
     kp = backend.observe().truth["keypoints"]
-    waist = kp["left_waist"]
-    for action, substeps in ((PickPlace(pick=tuple(waist), place=(waist[0] - 0.05, waist[1], 0.0), lift=0.05), 2),
+    for action, substeps in ((short_fold(backend), 2),
                              (Fling(left=tuple(kp["left_shoulder"]), right=tuple(kp["right_shoulder"]),
                                     direction=(0.0, -1.0), place=(0.0, 0.15)), 1)):
         calls.clear()
