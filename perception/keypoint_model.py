@@ -1060,6 +1060,7 @@ def render_sample(
     keypoints in the full image (K, 2).
     """
     from funnels.robots.sim.camera import render
+    from funnels.robots.sim.reference import flipped_over
 
     v = ds.vertices[i].astype(np.float64).copy()
     ids = list(ds.keypoint_ids[i])
@@ -1071,10 +1072,9 @@ def render_sample(
             v[:, 0] *= -1.0
             ids = _sides_swapped(ids, ds.names)
         if augment.turn_over and rng.random() < augment.turn_over:
-            # About the garment's axis: x and the layers' heights reversed, so the back
-            # layer lies on top; seen from above the sides change places.
-            v[:, 0] *= -1.0
-            v[:, 2] = v[:, 2].max() + v[:, 2].min() - v[:, 2]
+            # About the garment's axis (the back layer on top): seen from above the sides
+            # change places.
+            v = flipped_over(v)
             ids = _sides_swapped(ids, ds.names)
         theta = rng.uniform(-augment.rotation, augment.rotation)
         c, s = math.cos(theta), math.sin(theta)

@@ -136,6 +136,7 @@ def test_the_learned_detector_finds_a_shirt_lying_back_up() -> None:
     shirts of session 11's funnel table)."""
     from funnels.perception.keypoint_model import mirror_name, names_for
     from funnels.robots.sim.camera import CameraConfig, make_camera, render
+    from funnels.robots.sim.reference import flipped_over
     from funnels.skills.keypoints import default_checkpoint, detect_keypoints
 
     model = KeypointModel.load(default_checkpoint("shirt"), category="shirt")
@@ -143,9 +144,8 @@ def test_the_learned_detector_finds_a_shirt_lying_back_up() -> None:
     camera = make_camera(CameraConfig(), 480)
     for k, (x, y, theta) in enumerate(POSES):
         g = make_garment("shirt", TEST_SHIRTS[k])
-        v = g.vertices.copy()
-        v[:, 0] *= -1.0  # turned over about its axis: the back layer on top
-        v[:, 2] = v[:, 2].max() + v[:, 2].min() - v[:, 2] + 0.005
+        v = flipped_over(g.vertices)  # turned over about its axis: the back layer on top
+        v[:, 2] += 0.005
         c, s = math.cos(theta), math.sin(theta)
         v[:, :2] = v[:, :2] @ np.array([[c, s], [-s, c]]) + (x, y)
         rgb, depth, _ = render(camera, v, g.triangles, g.face_layer)
