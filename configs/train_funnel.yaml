@@ -20,7 +20,7 @@ exploration:
   half_life_primitive: 5000     # implementation: 10000
   half_life_params: 2500        # implementation: 5000
   minimum: 0.0
-warm_start: {episodes: 0, execute: mapped}
+warm_start: {episodes: 0, execute: mapped, margin_weight: 0.0}  # margin: DQfD's loss on demonstrations (not the paper's)
 replay: {capacity: 100000, shard_size: 64, dtype: float16, min_size: 8}
 workers: 2                      # parallel sim workers on Ray; 0: in this process
 checkpoint_every: 10

@@ -36,6 +36,7 @@ from funnels.skills.policies.value_maps import (
     Selection,
     ValueMapConfig,
     ValueMapPolicy,
+    combine,
     decode_action,
     load_checkpoint,
     static_valid_masks,
@@ -293,3 +294,58 @@ def test_exploration_halves_at_its_half_lives() -> None:
     assert p == pytest.approx(2 ** -0.5) and a == pytest.approx(0.5)
     assert training.ExplorationConfig(minimum=0.1).epsilons(10**6) == (0.1, 0.1)
     assert ViewSpec.paper() is not None  # the view spec the paper config builds on
+
+
+# -------------------------------------------------------- warm start: DQfD's margin
+def test_margin_loss_is_the_gap_to_the_best_other_pixel_plus_the_margin() -> None:
+    from funnels.skills.policies.value_maps import margin_loss
+
+    maps = torch.zeros(1, 2, 2, 8, 8)
+    maps[0, :, 1, 3, 4] = 2.0  # the expert's pick&place pixel, both terms
+    one = (torch.tensor([1]), torch.tensor([3]), torch.tensor([4]))
+    # Ahead of every other pixel by more than the margin: no loss.
+    assert float(margin_loss(maps, *one, alpha=0.6, margin=0.8)) == pytest.approx(0.0)
+    # A fling pixel far away at 1.5 (combined): the loss is 1.5 + 0.8 - 2.0.
+    maps[0, :, 0, 7, 0] = 1.5
+    assert float(margin_loss(maps, *one, alpha=0.6, margin=0.8)) == pytest.approx(0.3)
+    # A neighbour of the expert's pixel (same primitive, within the radius) gets no margin,
+    # and a higher neighbour costs only what it is ahead by.
+    maps[0, :, 0, 7, 0] = 0.0
+    maps[0, :, 1, 4, 5] = 2.1
+    assert float(margin_loss(maps, *one, alpha=0.6, margin=0.8, radius=2)) == pytest.approx(0.1)
+    assert float(margin_loss(maps, *one, alpha=0.6, margin=0.8, radius=1)) == pytest.approx(0.9)
+    # Each term counts by alpha: V_A alone at 1.0 on another pixel combines to 0.6.
+    maps[0, :, 1, 4, 5] = 0.0
+    maps[0, 1, 0, 0, 0] = 1.0
+    assert float(margin_loss(maps, *one, alpha=0.6, margin=1.5)) == pytest.approx(0.1)
+
+
+def test_the_margin_makes_a_few_demonstrations_the_argmax_of_their_views() -> None:
+    """What the warm start needs from a handful of expert transitions: with the chosen-pixel
+    loss alone the network fits their values, and its argmax lands elsewhere in half of
+    the views (random views, 60 updates); with DQfD's margin it lands on (or next to)
+    the expert's pixel in each."""
+    vcfg = ValueMapConfig.compact(**{k: v for k, v in TINY_POLICY.items() if k != "variant"})
+    rng = np.random.default_rng(0)
+    n, r = 6, vcfg.resolution
+    views = rng.random((n, vcfg.in_channels, r, r)).astype(np.float32)
+    from funnels.skills.policies.replay import Batch, SOURCES
+
+    batch = Batch(views=views, primitive=rng.integers(0, 2, n), row=rng.integers(6, r - 6, n),
+                  col=rng.integers(6, r - 6, n), target=rng.uniform(0.2, 1.0, (n, 2)).astype(np.float32),
+                  extra={"source": np.full(n, SOURCES.index("expert"), np.int8)})
+
+    def hits(margin_weight: float) -> int:
+        torch.manual_seed(0)
+        learner = Learner(FactorisedValueNet(vcfg), lr=3e-3, loss="smooth_l1", margin_weight=margin_weight)
+        for _ in range(60):
+            learner.update(batch)
+        learner.model.eval()
+        with torch.no_grad():
+            comb = combine(learner.model(torch.from_numpy(views)), vcfg.alpha).numpy()  # (n, 2, R, R)
+        best = [np.unravel_index(int(c.argmax()), c.shape) for c in comb]
+        return sum(int(p == batch.primitive[i] and abs(rr - batch.row[i]) <= 2 and abs(cc - batch.col[i]) <= 2)
+                   for i, (p, rr, cc) in enumerate(best))
+
+    without, with_margin = hits(0.0), hits(1.0)
+    assert with_margin >= n - 1 and without <= n // 2, (without, with_margin)  # measured: 6 and 3

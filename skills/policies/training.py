@@ -40,6 +40,12 @@ the same side. The target on that pixel is the measured delta reward of an actio
   which no pixel of the policy can express) and its delta is put on the nearest pixel;
   only pixels within ``max_map_error_px`` are kept. A supervised target, biased upwards.
 
+The chosen-pixel loss says nothing about a view's other pixels, so after a few
+demonstrations the argmax lands wherever the untrained values peak. ``margin_weight``
+adds DQfD's large-margin loss (Hester et al. 2018) on every expert transition sampled:
+the expert's pixel must beat the rest of its view by ``margin``
+(:func:`~funnels.skills.policies.value_maps.margin_loss`).
+
 Expert steps do not advance the epsilon schedule, so the exploration that follows
 starts where ``exploration.start`` says.
 
@@ -83,7 +89,7 @@ from funnels.perception.metrics import iou
 from funnels.perception.reward import DELTA_REWARD_SCALE, PAPER_TAU, Rewards, delta_rewards, rewards
 from funnels.perception.views import ViewStack, uv_to_rc
 from funnels.robots.base import Action, Fling, MotionStatus, Observation, PickPlace, Pose2D, require_truth
-from funnels.skills.policies.replay import Batch, ReplayBuffer, Transition
+from funnels.skills.policies.replay import SOURCES, Batch, ReplayBuffer, Transition
 from funnels.skills.policies.value_maps import (
     PRIMITIVES,
     CheckpointError,
@@ -96,6 +102,7 @@ from funnels.skills.policies.value_maps import (
     decode_action,
     lift_view_pixels,
     load_checkpoint,
+    margin_loss,
     save_checkpoint,
     select_action,
     static_valid_masks,
@@ -151,12 +158,20 @@ class WarmStartConfig(BaseModel):
         execute: "mapped" runs the nearest policy action; "expert" runs the expert's.
         max_map_error_px: With "expert", demonstrations whose nearest pixel is further
             than this (view pixels) from the expert's points are not stored.
+        margin_weight: Weight of DQfD's large-margin loss on demonstrations
+            (:func:`~funnels.skills.policies.value_maps.margin_loss`; 0: the chosen-pixel
+            loss only). It applies to every expert transition sampled, for the whole run.
+        margin: The margin, in scaled delta rewards (DQfD: 0.8).
+        margin_radius_px: View pixels around the expert's that get no margin.
     """
 
     model_config = ConfigDict(extra="forbid")
     episodes: int = Field(0, ge=0)
     execute: Literal["mapped", "expert"] = "mapped"
     max_map_error_px: float = Field(6.0, gt=0)
+    margin_weight: float = Field(0.0, ge=0)
+    margin: float = Field(0.8, gt=0)
+    margin_radius_px: int = Field(2, ge=0)
 
 
 class ReplayConfig(BaseModel):
@@ -844,7 +859,8 @@ def pick_device(name: str = "auto") -> torch.device:
 
 
 class Learner:
-    """Adam on the chosen-pixel loss of both reward terms (train-mode BatchNorm).
+    """Adam on the chosen-pixel loss of both reward terms (train-mode BatchNorm), plus,
+    with ``margin_weight``, DQfD's large-margin loss on the batch's expert transitions.
 
     Args:
         model: The network (moved to ``device``).
@@ -853,15 +869,18 @@ class Learner:
         loss: "mse" (paper) or "smooth_l1" (public implementation).
         grad_clip: Gradient-norm clip, or None.
         device: Where the network trains.
+        margin_weight, margin, margin_radius: See :class:`WarmStartConfig`.
     """
 
     def __init__(self, model: FactorisedValueNet, *, lr: float = 1e-4, weight_decay: float = 0.0,
                  loss: Literal["mse", "smooth_l1"] = "mse", grad_clip: float | None = None,
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", margin_weight: float = 0.0, margin: float = 0.8,
+                 margin_radius: int = 2) -> None:
         self.device = torch.device(device)
         self.model = model.to(self.device)
         self.loss_kind = loss
         self.grad_clip = grad_clip
+        self.margin_weight, self.margin, self.margin_radius = margin_weight, margin, margin_radius
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=lr, weight_decay=weight_decay)
 
     def _tensors(self, batch: Batch) -> tuple[torch.Tensor, ...]:
@@ -870,11 +889,24 @@ class Learner:
                 torch.from_numpy(batch.row).to(d), torch.from_numpy(batch.col).to(d),
                 torch.from_numpy(batch.target).to(d))
 
+    def _loss(self, maps: torch.Tensor, batch: Batch, p: torch.Tensor, r: torch.Tensor, c: torch.Tensor,
+              y: torch.Tensor) -> torch.Tensor:
+        loss = value_loss(maps, p, r, c, y, self.loss_kind)
+        source = batch.extra.get("source")
+        if self.margin_weight > 0 and source is not None:
+            expert = torch.from_numpy(np.asarray(source) == SOURCES.index("expert")).to(self.device)
+            if bool(expert.any()):
+                share = float(expert.float().mean())  # a batch's mean over all its transitions
+                loss = loss + self.margin_weight * share * margin_loss(
+                    maps[expert], p[expert], r[expert], c[expert], self.model.config.alpha, self.margin,
+                    self.margin_radius)
+        return loss
+
     def update(self, batch: Batch) -> float:
         """One Adam step on ``batch``; returns its loss before the step."""
         x, p, r, c, y = self._tensors(batch)
         self.model.train()
-        loss = value_loss(self.model(x), p, r, c, y, self.loss_kind)
+        loss = self._loss(self.model(x), batch, p, r, c, y)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.grad_clip is not None:
@@ -887,7 +919,7 @@ class Learner:
         x, p, r, c, y = self._tensors(batch)
         self.model.eval()
         with torch.no_grad():
-            return float(value_loss(self.model(x), p, r, c, y, self.loss_kind))
+            return float(self._loss(self.model(x), batch, p, r, c, y))
 
     def cpu_state(self) -> dict[str, torch.Tensor]:
         """The weights on the CPU (what workers get)."""
@@ -1006,8 +1038,10 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
     else:
         torch.manual_seed(config.seed)
         model = FactorisedValueNet(vcfg)
+    warm = config.warm_start
     learner = Learner(model, lr=config.lr, weight_decay=config.weight_decay, loss=config.loss,
-                      grad_clip=config.grad_clip, device=device)
+                      grad_clip=config.grad_clip, device=device, margin_weight=warm.margin_weight,
+                      margin=warm.margin, margin_radius=warm.margin_radius_px)
     if optimizer_state is not None:
         learner.optimizer.load_state_dict(optimizer_state)
         for g in learner.optimizer.param_groups:  # lr and weight decay may change on resume

@@ -312,6 +312,35 @@ def value_loss(maps: torch.Tensor, primitive: torch.Tensor, rows: torch.Tensor, 
     return fn(pred, targets.to(pred.dtype))
 
 
+def margin_loss(maps: torch.Tensor, primitive: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor,
+                alpha: float, margin: float = 0.8, radius: int = 2) -> torch.Tensor:
+    """DQfD's large-margin loss on demonstrations (Hester et al. 2018, "Deep Q-learning
+    from Demonstrations", J_E): ``max_a [V(a) + l(a)] - V(a_E)`` over the combined map of
+    the demonstration's view, with ``l = margin`` for every pixel of both primitives but
+    the expert's and those within ``radius`` pixels of it (same primitive, which decode
+    to nearly the same action). The chosen-pixel loss alone says nothing about the other
+    pixels of a view, so a policy warm-started on a few demonstrations takes its argmax
+    wherever its untrained values happen to peak; this makes the expert's pixel the
+    view's best by at least the margin.
+
+    Args:
+        maps: (B, 2, 2, R, R) network output.
+        primitive, rows, cols: (B,) the expert's pixel.
+        alpha: The policy's combination weight (:func:`combine`).
+        margin: In the units of the targets (scaled delta rewards; DQfD: 0.8).
+        radius: Pixels around the expert's that get no margin.
+    """
+    comb = combine(maps, alpha)  # (B, 2, R, R)
+    n, r = comb.shape[0], comb.shape[-1]
+    b = torch.arange(n, device=comb.device)
+    grid = torch.arange(r, device=comb.device)
+    near = ((grid.view(1, r, 1) - rows.view(n, 1, 1)) ** 2
+            + (grid.view(1, 1, r) - cols.view(n, 1, 1)) ** 2) <= radius ** 2  # (B, R, R)
+    gap = torch.full_like(comb, margin)
+    gap[b, primitive] = torch.where(near, 0.0, margin).to(comb.dtype)
+    return ((comb + gap).amax(dim=(1, 2, 3)) - comb[b, primitive, rows, cols]).mean()
+
+
 def fuse_for_inference(model: FactorisedValueNet) -> FactorisedValueNet:
     """An eval-mode copy with every BatchNorm folded into the conv before it.
 
