@@ -48,7 +48,8 @@ class EpisodeResult:
     index: int
     history: list[dict[str, Any]]  # metrics after 0, 1, ... actions
     wall: float
-    error: str = ""
+    error: str = ""  # the episode broke (no history)
+    ended: str = ""  # why the funnel stopped before its last step ("" when it ran them all)
 
     def final(self) -> dict[str, Any]:
         return self.history[-1] if self.history else {}
@@ -68,6 +69,7 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
     from funnels.behaviours import runner
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.base import make_backend
+    from funnels.skills.canonicalize import CanonicalizeAlign
 
     target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
     until = json.dumps({"iou": stop_iou}) if stop_iou is not None else "{iou: null}"
@@ -85,7 +87,10 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
         return EpisodeResult(index, [], time.monotonic() - start, error=f"{type(exc).__name__}: {exc}")
     finally:
         sim.close()
-    return EpisodeResult(index, history, time.monotonic() - start)
+    # force_success hides the funnel's FAILURE from the root; its own message says why it stopped.
+    funnel = next(n for n in built.root.iterate() if isinstance(n, CanonicalizeAlign))
+    early = funnel.status == py_trees.common.Status.FAILURE and len(history) - 1 < steps
+    return EpisodeResult(index, history, time.monotonic() - start, ended=funnel.feedback_message if early else "")
 
 
 def _save_final_view(folder: Path, index: int, obs: Any, metrics: dict[str, Any]) -> None:
@@ -269,11 +274,11 @@ def write_results(results: Sequence[EpisodeResult], out: Path,
     csv_path, json_path = out / "episodes.csv", out / "episodes.json"
     with _replacing(csv_path) as fh:
         writer = csv.writer(fh)
-        writer.writerow(["task", "which", *COLUMNS, "steps", "wall_s", "error"])
+        writer.writerow(["task", "which", *COLUMNS, "steps", "wall_s", "error", "ended"])
         for r in results:
             for which, row in (("final", r.final()), ("best", r.best())):
                 writer.writerow([r.index, which, *(row.get(c, "") for c in (*COLUMNS, "steps")), f"{r.wall:.1f}",
-                                 r.error])
+                                 r.error, r.ended])
     with _replacing(json_path) as fh:
         fh.write(json.dumps({"run": run or {}, "episodes": [r.__dict__ for r in results]}, indent=1, default=float))
     return csv_path, json_path
@@ -295,6 +300,9 @@ def _tick(bar: Any, result: EpisodeResult) -> None:
                                 f"{len(result.history) - 1} steps")
     if result.error:
         print(f"funnels eval: task {result.index}: {result.error}", file=sys.stderr)
+    elif result.ended:
+        print(f"funnels eval: task {result.index}: stopped after {len(result.history) - 1} steps: {result.ended}",
+              file=sys.stderr)
 
 
 # ----------------------------------------------------------------------------- folding
@@ -388,6 +396,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     from funnels.behaviours import runner
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.base import make_backend
+    from funnels.skills.canonicalize import CanonicalizeAlign
     from funnels.skills.canonicalize import Target
     from funnels.skills.measure import measure
     import py_trees
@@ -568,6 +577,7 @@ def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | No
     """Compute task ``index``'s reference folds in this (fresh) process and keep them in
     ``references`` for the rows; a reference that blows up is left for the rows to report."""
     from funnels.robots.base import make_backend
+    from funnels.skills.canonicalize import CanonicalizeAlign
     from funnels.robots.sim.tasks import load_tasks
 
     sim = make_backend("sim", backend or {})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import textwrap
 from pathlib import Path
@@ -14,7 +15,7 @@ import pytest
 from funnels.behaviours import runner
 from funnels.behaviours.loader import load_tree
 from funnels.behaviours.tick_log import NullLog
-from funnels.robots.base import Fling, NullBackend, PrivilegedStateMissing, Pose2D
+from funnels.robots.base import Fling, NullBackend, PickPlace, PrivilegedStateMissing, Pose2D
 from funnels.skills.policies.expert import ExpertPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -293,6 +294,30 @@ def test_a_task_file_written_again_is_the_same_run(tmp_path: Path) -> None:
     moved.vertices = moved.vertices + 1e-9
     other = save_tasks([moved], tmp_path / "c.npz")
     assert evaluate.task_digest(other) != evaluate.task_digest(first)
+
+
+class OffTablePolicy:
+    """Proposes a pick&place far off the table: every one is refused before anything moves."""
+
+    name = "off_table"
+    last_info: dict = {}
+
+    def act(self, obs, target, **_):
+        return PickPlace(pick=(5.0, 5.0, 0.0), place=(5.1, 5.0, 0.0))
+
+
+def test_a_funnel_episode_that_stops_early_says_why(tmp_path: Path, monkeypatch) -> None:
+    from funnels.skills import evaluate
+    from funnels.skills.policies import _POLICIES
+
+    monkeypatch.setitem(_POLICIES, "off_table", f"{__name__}:OffTablePolicy")
+    tasks = str(stand_in_tasks(tmp_path / "tasks.npz", 1))
+    result = evaluate.run_funnel_episode(tasks, 0, policy="off_table", primitives="pick_place", steps=5)
+    assert result.error == "" and len(result.history) == 1  # measured once, no action ran
+    assert result.ended.startswith("the backend refused 3 actions in a row")
+    evaluate.write_results([result], tmp_path / "out")
+    rows = list(csv.DictReader((tmp_path / "out" / "episodes.csv").open()))
+    assert [r["ended"] for r in rows] == [result.ended] * 2  # final and best rows
 
 
 def test_funnel_eval_images_are_what_keypoint_funnelled_reads(tmp_path: Path) -> None:

@@ -18,7 +18,7 @@ import torch
 
 from funnels.behaviours.errors import TreeError
 from funnels.perception.views import ViewSpec
-from funnels.robots.base import Fling, Observation, PickPlace
+from funnels.robots.base import DualPickPlace, Fling, Observation, PickPlace
 from funnels.robots.sim.camera import CameraConfig, make_camera
 from funnels.skills.policies import training
 from funnels.skills.policies.replay import ReplayBuffer, ReplayError, Transition
@@ -253,6 +253,42 @@ def test_expert_actions_map_back_to_the_pixel_that_decodes_to_them(primitive: st
         pts = lambda a: np.array([a.left, a.right] if p == 0 else [a.pick, a.place])[:, :2]  # noqa: E731
         d = np.abs(np.sort(pts(again), axis=0) - np.sort(pts(action), axis=0)).max()
         assert d < 0.01, d
+
+
+class _DragThenPickPlace:
+    """A scripted expert: a recentring drag (no policy pixel expresses it), then a pick&place."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def act(self, obs, target, **_):
+        self.calls += 1
+        v = np.asarray(obs.truth["vertices"])
+        centre = v.mean(axis=0)
+        near = lambda dx: tuple(v[np.linalg.norm(v[:, :2] - centre[:2] - (dx, 0.0), axis=1).argmin()])  # noqa: E731
+        if self.calls == 1:
+            left, right = near(-0.12), near(0.12)  # far enough apart for the two arms
+            shift = lambda p: (p[0], p[1] - 0.03, p[2])  # noqa: E731
+            return DualPickPlace(left=(left, shift(left)), right=(right, shift(right)))
+        pick = near(0.04)
+        return PickPlace(pick=pick, place=(pick[0] + 0.04, pick[1], pick[2]))
+
+
+@pytest.mark.slow
+def test_a_warm_start_episode_runs_the_experts_recentring_drag_and_goes_on(tasks) -> None:
+    from funnels.robots.sim.backend import SimBackend
+    from funnels.robots.sim.tasks import load_tasks
+
+    cfg = tiny_config(tasks)
+    backend = SimBackend(seed=3, **cfg.sim)
+    try:
+        stats = training.collect_episode(backend, ValueMapPolicy(cfg.value_map_config()), (0.0, 0.0), steps=2,
+                                         task=load_tasks(tasks)[0], expert=_DragThenPickPlace())
+    finally:
+        backend.close()
+    assert stats.error == "" and stats.refusals == 0, stats.error
+    assert stats.unmapped == 1  # the drag ran and taught nothing
+    assert [(t.step, t.primitive, t.source) for t in stats.transitions] == [(1, 1, "expert")]
 
 
 # ---------------------------------------------------------------------------- config

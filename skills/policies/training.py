@@ -40,6 +40,10 @@ the same side. The target on that pixel is the measured delta reward of an actio
   which no pixel of the policy can express) and its delta is put on the nearest pixel;
   only pixels within ``max_map_error_px`` are kept. A supervised target, biased upwards.
 
+The expert's recentring drag (a DualPickPlace, when the garment lies out of the arms'
+reach) has no policy pixel: it runs as the expert's own action, counts as a step and
+stores no transition, so the episode goes on from the recentred garment.
+
 The chosen-pixel loss says nothing about a view's other pixels, so after a few
 demonstrations the argmax lands wherever the untrained values peak. ``margin_weight``
 adds DQfD's large-margin loss (Hester et al. 2018) on every expert transition sampled:
@@ -88,7 +92,7 @@ from funnels.perception.goal import canonical_from_goal, goal_vertices
 from funnels.perception.metrics import iou
 from funnels.perception.reward import DELTA_REWARD_SCALE, PAPER_TAU, Rewards, delta_rewards, rewards
 from funnels.perception.views import ViewStack, uv_to_rc
-from funnels.robots.base import Action, Fling, MotionStatus, Observation, PickPlace, Pose2D, require_truth
+from funnels.robots.base import Action, DualPickPlace, Fling, MotionStatus, Observation, PickPlace, Pose2D, require_truth
 from funnels.skills.policies.replay import SOURCES, Batch, ReplayBuffer, Transition
 from funnels.skills.policies.value_maps import (
     PRIMITIVES,
@@ -419,8 +423,8 @@ class Choice:
     """An action chosen for training, with what the replay buffer needs."""
 
     action: Action
-    selection: Selection
-    stack: ViewStack
+    selection: Selection | None  # None: an expert action no policy pixel expresses (stored nowhere)
+    stack: ViewStack | None
     source: str  # "explore", "greedy", "expert"
     map_error: float = 0.0  # expert demonstrations: view-pixel distance to the expert's points
 
@@ -593,6 +597,8 @@ def expert_choice(expert: Any, policy: ValueMapPolicy, obs: Observation, target:
     """
     cfg = policy.config
     action = expert.act(obs, target, primitives=PRIMITIVES, refused=refused)
+    if isinstance(action, DualPickPlace):  # a recentring drag: runs as it is, teaches nothing
+        return Choice(action, None, None, "expert")
     if execute == "mapped" and isinstance(action, Fling):
         action = policy_side_fling(expert, obs, target, action)
     mask = _mask(obs)
@@ -638,6 +644,7 @@ class EpisodeStats:
         epsilon: The (primitive, params) epsilons it ran with.
         error: Why it ended early ("" when it ran all its steps).
         map_errors: Expert demonstrations' view-pixel mapping errors.
+        unmapped: Expert actions run without a transition (recentring drags).
     """
 
     episode: int
@@ -652,6 +659,7 @@ class EpisodeStats:
     epsilon: tuple[float, float] = (0.0, 0.0)
     error: str = ""
     map_errors: list[float] = field(default_factory=list)
+    unmapped: int = 0
 
     @property
     def mean_delta_ca(self) -> float:
@@ -731,7 +739,8 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
             before = state_rewards(obs, target, alpha=alpha, tau=tau)
             stats.refusals += 1
             refused.append(choice.action)
-            exclude.add(choice.selection.key)
+            if choice.selection is not None:
+                exclude.add(choice.selection.key)
             if len(refused) >= max_refusals:
                 stats.error = f"step {step}: {len(refused)} actions refused in a row; last: {reason}"
                 break
@@ -743,6 +752,9 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
         d = delta_rewards(before, after, delta_scale)
         before = after
         step += 1
+        if choice.selection is None:
+            stats.unmapped += 1
+            continue
         if choice.source == "expert":
             stats.map_errors.append(choice.map_error)
             if expert_execute == "expert" and choice.map_error > max_map_error_px:
