@@ -86,6 +86,21 @@ def test_every_category_loads_and_settles_without_blow_up() -> None:
         world.close()
 
 
+def test_loading_garments_leaves_no_file_behind(tmp_path, monkeypatch) -> None:
+    """pybullet reads a soft body from a file; a killed worker must not leave it in /tmp."""
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    world = SimWorld()
+    try:
+        for g in (make_garment("shirt", 0), make_garment("shirt", 0), make_garment("pants", 1)):
+            world.load(g)
+            assert world.vertices().shape[0] == g.n_vertices
+            assert list(tmp_path.iterdir()) == []
+    finally:
+        world.close()
+
+
 def test_tasks_reset_to_exactly_the_stored_positions(tmp_path) -> None:
     world = SimWorld()
     tasks = [make_task(c, kind, 0, 5, world=world, vertex_budget=240, gen=CHEAP)

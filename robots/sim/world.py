@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
 import tempfile
 from dataclasses import dataclass, field
 
@@ -106,7 +105,6 @@ class SimWorld:
         self.grasped: dict[str, np.ndarray] = {}
         self.iron: int | None = None
         self.board: int | None = None
-        self._obj_dir = tempfile.mkdtemp(prefix="funnels_sim_")
         self.steps = 0
         self._dt = self.config.time_step
 
@@ -151,29 +149,32 @@ class SimWorld:
                 p.GEOM_BOX, halfExtents=[s / 2 for s in cfg.iron_size], physicsClientId=cid
             )
             self.iron = p.createMultiBody(0, ishape, basePosition=[0, 0, 1.5], physicsClientId=cid)
-        path = os.path.join(self._obj_dir, f"{garment.category}_{garment.seed}_{garment.n_vertices}.obj")
-        if not os.path.exists(path):
-            with open(path, "w") as f:
-                f.write(garment.to_obj())
+        # pybullet loads soft bodies from files only; the file goes as soon as it is read,
+        # so a killed process (a Ray worker) leaves nothing behind in /tmp.
+        with tempfile.NamedTemporaryFile("w", prefix="funnels_garment_", suffix=".obj", delete=False) as f:
+            f.write(garment.to_obj())
         m = cfg.material
-        self.body = p.loadSoftBody(
-            path,
-            basePosition=[0, 0, cfg.drop_height],
-            scale=1.0,
-            mass=m.mass,
-            useNeoHookean=0,
-            useBendingSprings=1,
-            useMassSpring=1,
-            springElasticStiffness=m.elastic_stiffness,
-            springDampingStiffness=m.damping_stiffness,
-            springDampingAllDirections=0,
-            springBendingStiffness=m.bending_stiffness,
-            useSelfCollision=int(m.self_collision),
-            frictionCoeff=m.friction if scene == "table" else m.ironing_friction,
-            collisionMargin=m.collision_margin,
-            repulsionStiffness=m.repulsion_stiffness,
-            physicsClientId=cid,
-        )
+        try:
+            self.body = p.loadSoftBody(
+                f.name,
+                basePosition=[0, 0, cfg.drop_height],
+                scale=1.0,
+                mass=m.mass,
+                useNeoHookean=0,
+                useBendingSprings=1,
+                useMassSpring=1,
+                springElasticStiffness=m.elastic_stiffness,
+                springDampingStiffness=m.damping_stiffness,
+                springDampingAllDirections=0,
+                springBendingStiffness=m.bending_stiffness,
+                useSelfCollision=int(m.self_collision),
+                frictionCoeff=m.friction if scene == "table" else m.ironing_friction,
+                collisionMargin=m.collision_margin,
+                repulsionStiffness=m.repulsion_stiffness,
+                physicsClientId=cid,
+            )
+        finally:
+            os.unlink(f.name)
         self.garment = garment
         self.grippers = {
             a: p.createMultiBody(0, -1, -1, basePosition=[0, 0, 2.0], physicsClientId=cid) for a in ("left", "right")
@@ -274,7 +275,6 @@ class SimWorld:
             self.p.disconnect(physicsClientId=self.client)
         except Exception:  # already disconnected
             pass
-        shutil.rmtree(self._obj_dir, ignore_errors=True)
 
 
 def rest_edge_lengths(garment: Garment) -> tuple[np.ndarray, np.ndarray]:
