@@ -396,7 +396,6 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     from funnels.behaviours import runner
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.base import make_backend
-    from funnels.skills.canonicalize import CanonicalizeAlign
     from funnels.skills.canonicalize import Target
     from funnels.skills.measure import measure
     import py_trees
@@ -577,7 +576,6 @@ def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | No
     """Compute task ``index``'s reference folds in this (fresh) process and keep them in
     ``references`` for the rows; a reference that blows up is left for the rows to report."""
     from funnels.robots.base import make_backend
-    from funnels.skills.canonicalize import CanonicalizeAlign
     from funnels.robots.sim.tasks import load_tasks
 
     sim = make_backend("sim", backend or {})
