@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ import torch
 
 from funnels.behaviours.errors import TreeError
 from funnels.perception.views import ViewSpec
-from funnels.robots.base import DualPickPlace, Fling, Observation, PickPlace
+from funnels.robots.base import DualPickPlace, Fling, MotionStatus, Observation, PickPlace
 from funnels.robots.sim.camera import CameraConfig, make_camera
 from funnels.skills.policies import training
 from funnels.skills.policies.replay import ReplayBuffer, ReplayError, Transition
@@ -274,20 +275,40 @@ class _DragThenPickPlace:
         return PickPlace(pick=pick, place=(pick[0] + 0.04, pick[1], pick[2]))
 
 
-@pytest.mark.slow
-def test_a_warm_start_episode_runs_the_experts_recentring_drag_and_goes_on(tasks) -> None:
-    from funnels.robots.sim.backend import SimBackend
-    from funnels.robots.sim.tasks import load_tasks
+class _FlatClothBackend:
+    """The flat shirt at its goal, and every action succeeds at once: no physics, the
+    episode's bookkeeping only."""
 
-    cfg = tiny_config(tasks)
-    backend = SimBackend(seed=3, **cfg.sim)
-    try:
-        stats = training.collect_episode(backend, ValueMapPolicy(cfg.value_map_config()), (0.0, 0.0), steps=2,
-                                         task=load_tasks(tasks)[0], expert=_DragThenPickPlace())
-    finally:
-        backend.close()
+    def __init__(self, size: int = 128) -> None:
+        from funnels.perception.goal import rasterize_mask
+        from funnels.robots.sim.garments import make_garment
+
+        g = make_garment("shirt", 0)
+        cam = make_camera(CameraConfig(), size)
+        mask = rasterize_mask(cam, g.vertices, g.triangles).astype(bool)
+        rgb = np.full((size, size, 3), (72, 84, 96), np.uint8)
+        rgb[mask] = (226, 112, 54)
+        truth = {"mask": mask, "vertices": g.vertices, "goal_vertices": g.vertices, "goal_pose": (0.0, 0.0, 0.0),
+                 "triangles": g.triangles}
+        self.obs = Observation(rgb=rgb, depth=np.full((size, size), 2.0, np.float32), camera=cam, time=0.0,
+                               truth=truth)
+        self.started: list = []
+
+    def observe(self) -> Observation:
+        return self.obs
+
+    def start(self, action):
+        self.started.append(action)
+        return SimpleNamespace(poll=lambda: MotionStatus.SUCCESS)
+
+
+def test_a_warm_start_episode_runs_the_experts_recentring_drag_and_goes_on() -> None:
+    backend = _FlatClothBackend()
+    policy = ValueMapPolicy(ValueMapConfig.compact(search="full"))
+    stats = training.collect_episode(backend, policy, (0.0, 0.0), steps=2, expert=_DragThenPickPlace())
     assert stats.error == "" and stats.refusals == 0, stats.error
-    assert stats.unmapped == 1  # the drag ran and taught nothing
+    assert [type(a).__name__ for a in backend.started] == ["DualPickPlace", "PickPlace"]  # the drag ran as it was
+    assert stats.unmapped == 1  # and taught nothing
     assert [(t.step, t.primitive, t.source) for t in stats.transitions] == [(1, 1, "expert")]
 
 
