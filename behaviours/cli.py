@@ -330,8 +330,10 @@ def cmd_eval_funnel(args: argparse.Namespace) -> int:
     label = f"{args.policy}/{args.primitives}"
     print(evaluate.format_table(summary, label))
     failed = [r for r in results if r.error]
+    early = [r for r in results if r.ended]
     csv_path = out / "episodes.csv"
-    print(f"{len(results) - len(failed)} episodes ({len(failed)} failed), "
+    print(f"{len(results) - len(failed)} episodes ({len(failed)} failed, {len(early)} stopped before "
+          f"--steps {args.steps}: the ended column says why), "
           f"{time.monotonic() - start:.0f} s wall; results in {csv_path.parent}")
     return EXIT_FAILURE if len(failed) == len(results) else EXIT_SUCCESS
 

@@ -306,7 +306,7 @@ class OffTablePolicy:
         return PickPlace(pick=(5.0, 5.0, 0.0), place=(5.1, 5.0, 0.0))
 
 
-def test_a_funnel_episode_that_stops_early_says_why(tmp_path: Path, monkeypatch) -> None:
+def test_a_funnel_episode_that_stops_early_says_why(tmp_path: Path, monkeypatch, capsys) -> None:
     from funnels.skills import evaluate
     from funnels.skills.policies import _POLICIES
 
@@ -315,9 +315,15 @@ def test_a_funnel_episode_that_stops_early_says_why(tmp_path: Path, monkeypatch)
     result = evaluate.run_funnel_episode(tasks, 0, policy="off_table", primitives="pick_place", steps=5)
     assert result.error == "" and len(result.history) == 1  # measured once, no action ran
     assert result.ended.startswith("the backend refused 3 actions in a row")
-    evaluate.write_results([result], tmp_path / "out")
+    # `funnels eval funnel` counts it and keeps the reason in episodes.csv (final and best rows).
+    from funnels.behaviours import cli
+
+    code = cli.main(["eval", "funnel", "--tasks", tasks, "--policy", "off_table", "--primitives", "pick_place",
+                     "--steps", "5", "--workers", "0", "--out", str(tmp_path / "out")])
+    assert code == 0
+    assert "1 episodes (0 failed, 1 stopped before --steps 5" in capsys.readouterr().out
     rows = list(csv.DictReader((tmp_path / "out" / "episodes.csv").open()))
-    assert [r["ended"] for r in rows] == [result.ended] * 2  # final and best rows
+    assert [r["ended"] for r in rows] == [result.ended] * 2
 
 
 def test_funnel_eval_images_are_what_keypoint_funnelled_reads(tmp_path: Path) -> None:
