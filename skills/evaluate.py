@@ -31,15 +31,13 @@ blackboard: {{target: {target}}}
 root:
   sequence:
     - reset_garment: {{tasks: "{tasks}", index: {index}}}
-    - force_success:
-        child:
-          canonicalize_align:
-            target: "{{target}}"
-            until: {until}
-            max_steps: {steps}
-            policy: {policy}
-            primitives: {primitives}
-            metrics: "{{funnel}}"
+    - canonicalize_align:
+        target: "{{target}}"
+        until: {until}
+        max_steps: {steps}
+        policy: {policy}
+        primitives: {primitives}
+        metrics: "{{funnel}}"
 """
 
 
@@ -69,7 +67,6 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
     from funnels.behaviours import runner
     from funnels.behaviours.tick_log import NullLog
     from funnels.robots.base import make_backend
-    from funnels.skills.canonicalize import CanonicalizeAlign
 
     target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
     until = json.dumps({"iou": stop_iou}) if stop_iou is not None else "{iou: null}"
@@ -79,7 +76,7 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
     built = _load_text(text, "episode")
     sim = make_backend("sim", backend or {})
     try:
-        runner.run(built, sim, NullLog(), max_ticks=200_000)
+        run = runner.run(built, sim, NullLog(), max_ticks=200_000)
         history = list((py_trees.blackboard.Blackboard.storage.get("/funnel") or {}).get("history", []))
         if images:
             _save_final_view(Path(images), index, sim.observe(), history[-1] if history else {})
@@ -87,10 +84,10 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
         return EpisodeResult(index, [], time.monotonic() - start, error=f"{type(exc).__name__}: {exc}")
     finally:
         sim.close()
-    # force_success hides the funnel's FAILURE from the root; its own message says why it stopped.
-    funnel = next(n for n in built.root.iterate() if isinstance(n, CanonicalizeAlign))
-    early = funnel.status == py_trees.common.Status.FAILURE and len(history) - 1 < steps
-    return EpisodeResult(index, history, time.monotonic() - start, ended=funnel.feedback_message if early else "")
+    # Every episode without an early stop fails ("not converged after N steps"); one that
+    # failed short of its steps says why.
+    early = run.status == "FAILURE" and len(history) - 1 < steps
+    return EpisodeResult(index, history, time.monotonic() - start, ended=run.reason if early else "")
 
 
 def _save_final_view(folder: Path, index: int, obs: Any, metrics: dict[str, Any]) -> None:

@@ -314,7 +314,7 @@ def test_a_funnel_episode_that_stops_early_says_why(tmp_path: Path, monkeypatch,
     tasks = str(stand_in_tasks(tmp_path / "tasks.npz", 1))
     result = evaluate.run_funnel_episode(tasks, 0, policy="off_table", primitives="pick_place", steps=5)
     assert result.error == "" and len(result.history) == 1  # measured once, no action ran
-    assert result.ended.startswith("the backend refused 3 actions in a row")
+    assert result.ended.startswith("canonicalize_align: the backend refused 3 actions in a row")
     # `funnels eval funnel` counts it and keeps the reason in episodes.csv (final and best rows).
     from funnels.behaviours import cli
 
