@@ -148,7 +148,10 @@ def _convert(node: yaml.Node, display: str) -> YNode:
             kline, kcol = key_node.start_mark.line + 1, key_node.start_mark.column + 1
             if not isinstance(key_node, yaml.ScalarNode):
                 raise TreeError([Diagnostic(display, kline, kcol, "mapping keys must be plain strings")])
-            key = _SCALARS.construct_object(key_node)
+            try:
+                key = _SCALARS.construct_object(key_node)
+            except yaml.YAMLError:  # e.g. a bare '=' key, PyYAML's 'value' tag
+                raise TreeError([Diagnostic(display, kline, kcol, "mapping keys must be plain strings")]) from None
             if key is None or isinstance(key, (dict, list)):
                 raise TreeError([Diagnostic(display, kline, kcol, "mapping keys must be plain strings")])
             key = str(key)

@@ -77,6 +77,12 @@ def test_alias_bomb_is_refused_before_expansion() -> None:
         parse_yaml(bomb.encode(), "bomb.yaml")
 
 
+def test_a_bare_equals_key_is_a_tree_error_at_its_line() -> None:
+    """PyYAML reads a bare '=' as its 'value' tag and cannot construct it (found by the fuzz test below)."""
+    with pytest.raises(TreeError, match=r"eq\.yaml:3:14: mapping keys must be plain strings"):
+        parse_yaml(b"name: t\nroot: {succeed: }\nblackboard: {=: false, b: false}\n", "eq.yaml")
+
+
 # ------------------------------------------------------------------ property-based
 _VALID = [p.read_text() for p in sorted(GOOD.glob("*.yaml"))]
 
@@ -109,7 +115,7 @@ def _mutate(text: str, rng: random.Random) -> str:
     return "\n".join(lines) + "\n"
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(st.integers(0, len(_VALID) - 1), st.integers(0, 2**32), st.integers(1, 4))
 def test_loader_only_raises_its_own_error(tmp_path_factory, which: int, seed: int, edits: int) -> None:
     rng = random.Random(seed)
