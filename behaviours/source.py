@@ -146,12 +146,10 @@ def _convert(node: yaml.Node, display: str) -> YNode:
         marks: dict[str, tuple[int, int]] = {}
         for key_node, value_node in node.value:
             kline, kcol = key_node.start_mark.line + 1, key_node.start_mark.column + 1
-            if not isinstance(key_node, yaml.ScalarNode):
-                raise TreeError([Diagnostic(display, kline, kcol, "mapping keys must be plain strings")])
             try:
-                key = _SCALARS.construct_object(key_node)
+                key = _SCALARS.construct_object(key_node) if isinstance(key_node, yaml.ScalarNode) else None
             except yaml.YAMLError:  # e.g. a bare '=' key, PyYAML's 'value' tag
-                raise TreeError([Diagnostic(display, kline, kcol, "mapping keys must be plain strings")]) from None
+                key = None
             if key is None or isinstance(key, (dict, list)):
                 raise TreeError([Diagnostic(display, kline, kcol, "mapping keys must be plain strings")])
             key = str(key)
