@@ -263,6 +263,28 @@ def test_expert_passes_over_corrections_the_arms_cannot_do(backend: SimBackend, 
     assert asked[-1] == action
 
 
+def test_expert_flings_when_no_correction_passes_the_dry_run(backend: SimBackend, canonical_shirt) -> None:
+    """Every pick&place and drag refused by the dry run: once its checks are spent, the
+    expert flings (a refused action counts towards the funnel's end, a fling does not);
+    with pick&place only, it offers the next correction unchecked, for the backend to refuse."""
+    from funnels.skills.policies.expert import ExpertPolicy
+
+    backend.reset(canonical_shirt)
+    v = backend.world.vertices()
+    v[v[:, 0] < np.quantile(v[:, 0], 0.2), 1] += 0.1  # a sleeve out of place: pick&places first
+    backend.world.set_vertices(v)
+    obs = backend.observe()
+    asked = []
+    flings_only = lambda a: (asked.append(a), None if isinstance(a, Fling) else "no")[1]  # noqa: E731
+    expert = ExpertPolicy(max_correction_checks=4)
+    action = expert.act(obs, Pose2D(), feasible=flings_only)
+    assert isinstance(action, Fling) and expert.last_info["why"] == "no feasible correction"
+    assert sum(not isinstance(a, Fling) for a in asked) == 4  # the whole budget, no more
+    asked.clear()
+    offered = expert.act(obs, Pose2D(), feasible=flings_only, primitives=("pick_place",))
+    assert not isinstance(offered, Fling) and len(asked) == 4 and offered not in asked
+
+
 def test_nested_settings_from_a_tree_file_reach_the_world() -> None:
     b = SimBackend(world={"material": {"friction": 0.3}, "table_friction": 0.9})
     try:

@@ -124,18 +124,25 @@ class ExpertPolicy:
         far = (cover < self.pick_place_above_coverage or mask_iou < self.fling_below_iou) \
             and mask_iou < self.pick_place_above
         use_fling = "fling" in primitives and ("pick_place" not in primitives or far)
+        why = None
         if not use_fling:
-            action = self.correction(verts, goal, canonical, obs, visible, refused, feasible)
+            # With flings allowed, a correction the dry run never passed is not offered: three
+            # refusals in a row end the funnel, a fling does not.
+            action = self.correction(verts, goal, canonical, obs, visible, refused, feasible,
+                                     offer_unchecked="fling" not in primitives)
             if action is not None:
                 self.last_info = {"primitive": "pick_place", "iou": mask_iou}
                 return action
             if "fling" not in primitives:
                 raise ValueError("no correction left above min_correction and flinging is not allowed")
+            why = "no feasible correction"
         if refused and isinstance(refused[-1], Fling) and "pick_place" in primitives and len(refused) == 1:
             # The fling was out of reach: drag the garment towards the target first.
             self.last_info = {"primitive": "pick_place", "iou": mask_iou, "why": "recentre"}
             return self.recentre(verts, target, visible)
         self.last_info = {"primitive": "fling", "iou": mask_iou}
+        if why is not None:
+            self.last_info["why"] = why
         if feasible is None:
             return self.aligned_fling(verts, canonical, target, obs, visible, len(refused))
         tried = []
@@ -221,19 +228,22 @@ class ExpertPolicy:
 
     def correction(self, verts: np.ndarray, goal: np.ndarray, canonical: np.ndarray, obs: Observation,
                    visible: np.ndarray, refused: Sequence[Action],
-                   feasible: Callable[[Action], str | None] | None = None) -> Action | None:
+                   feasible: Callable[[Action], str | None] | None = None,
+                   offer_unchecked: bool = True) -> Action | None:
         """Shape first, then pose: a pick&place that moves the worst-placed visible vertex to
         where the best-aligned goal has it (fixing a sleeve does not drag the garment
         towards the target, which a single grasp cannot do without deforming it); once the
         shape is right, a two-arm drag that slides the whole garment onto the target.
-        With ``feasible``, candidates the arms cannot do are passed over (a few checks at most)."""
+        With ``feasible``, candidates the arms cannot do are passed over (a few checks at most);
+        once the checks are spent, the next candidate is offered unchecked (the backend says
+        why if it must) or, without ``offer_unchecked``, there is no correction (None)."""
         checks = [self.max_correction_checks]
 
         def ok(action: Action | None) -> bool:
             if action is None or feasible is None:
                 return action is not None
-            if checks[0] <= 0:  # out of checks: offer it, the backend says why if it must
-                return True
+            if checks[0] <= 0:
+                return offer_unchecked
             checks[0] -= 1
             return feasible(action) is None
 
