@@ -3,16 +3,18 @@
 The flat-shirt numbers of bench/keypoint_error.py are lower bounds: a funnelled shirt is
 wrinkled, its collar bunched, a sleeve sometimes folded back. This bench reads views saved
 with the simulator's keypoints (no simulation here; a fit is ~0.5 s), either a fold
-table's run with the truth detector or a funnel table's final views:
+table's run (any detector since session 16; before, the truth detector's) or a funnel
+table's final views:
 
-    python bench/fold_table.py --n 20 --starts funnel --detector truth --out runs/fold_truth20
-    python bench/keypoint_funnelled.py runs/fold_truth20
+    python bench/fold_table.py --n 20 --starts funnel --out runs/fold_table
+    python bench/keypoint_funnelled.py runs/fold_table
     python bench/funnel_table.py --kinds hard --categories ""     # writes runs/funnel_table_images
     python bench/keypoint_funnelled.py runs/funnel_table_images/shirt_hard_both [--min-iou 0.75]
 
 For each task, the funnelled view (fold table: ``images/NNN_funnel_before.png``,
-``_before_depth.npy`` and the keypoints the folds were planned from,
-``NNN_funnel_keypoints.json``; funnel table: ``NNN_final.png``, ``_final_depth.npy``,
+``_before_depth.npy`` and the simulator's keypoints, ``NNN_funnel_truth_keypoints.json``,
+or, in older truth-detector runs, the ones the folds used, ``NNN_funnel_keypoints.json``;
+funnel table: ``NNN_final.png``, ``_final_depth.npy``,
 ``_final_keypoints.json``), it runs the template and learned detectors on the same view and
 prints, per keypoint, the mean and largest distance on the table (cm) and the mean offset
 along the body axis (+: towards the waist), then one summary line. ``--min-iou`` keeps the
@@ -45,7 +47,12 @@ def views(folder: Path, min_iou: float = 0.0):
     if (folder / "folds.csv").exists():
         with (folder / "folds.csv").open() as fh:
             outcome = {int(r["index"]): r["success"] == "True" for r in csv.DictReader(fh) if r["start"] == "funnel"}
-    saved = [(p, "funnel_before", "funnel_before_depth") for p in sorted((folder / "images").glob("*_funnel_keypoints.json"))]
+    # A fold table's view: the simulator's keypoints (saved since session 16), or, in older
+    # runs with the truth detector, the keypoints the folds used.
+    images = folder / "images"
+    saved = [(p, "funnel_before", "funnel_before_depth") for p in sorted(images.glob("*_funnel_truth_keypoints.json"))]
+    saved += [(p, "funnel_before", "funnel_before_depth") for p in sorted(images.glob("*_funnel_keypoints.json"))
+              if not (images / p.name.replace("_funnel_", "_funnel_truth_")).exists()]
     saved += [(p, "final", "final_depth") for p in sorted(folder.glob("*_final_keypoints.json"))]
     for path, image, depth_name in saved:
         task = int(path.name[:3])

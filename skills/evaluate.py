@@ -96,12 +96,17 @@ def _save_final_view(folder: Path, index: int, obs: Any, metrics: dict[str, Any]
     final metrics)."""
     _save_image(folder / f"{index:03d}_final.png", obs.rgb)
     np.save(folder / f"{index:03d}_final_depth.npy", obs.depth.astype(np.float32))
+    _save_truth_keypoints(folder / f"{index:03d}_final_keypoints.json", obs, metrics)
+
+
+def _save_truth_keypoints(path: Path, obs: Any, metrics: dict[str, Any] | None = None) -> None:
+    """The simulator's keypoints of the view, as ``detect_keypoints`` writes its own (points,
+    pixels), with ``detector: truth``: bench/keypoint_funnelled.py scores detectors on it."""
     truth = obs.truth or {}
     points = {name: np.asarray(p, dtype=float).tolist() for name, p in truth.get("keypoints", {}).items()}
     pixels = dict(zip(points, obs.camera.table_to_pixel(np.asarray(list(points.values()))).tolist())) if points else {}
-    (folder / f"{index:03d}_final_keypoints.json").write_text(json.dumps(
-        {"category": truth.get("category"), "detector": "truth", "points": points, "pixels": pixels,
-         "metrics": metrics}, default=float))
+    path.write_text(json.dumps({"category": truth.get("category"), "detector": "truth", "points": points,
+                                "pixels": pixels, "metrics": metrics or {}}, default=float))
 
 
 def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_address: str | None = None,
@@ -464,6 +469,8 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         result.r_unf, result.r_ca, result.flipped = fold["r_unf"], fold["r_ca"], bool(fold.get("flipped"))
         if images:
             _save_images(Path(images), result, before.rgb, sim.observe().rgb, used, before.depth)
+            _save_truth_keypoints(Path(images) / f"{index:03d}_{start}_truth_keypoints.json", before,
+                                  {"iou": result.iou})
     except Exception as exc:  # one broken episode must not end the evaluation
         result.error = f"{type(exc).__name__}: {exc}"
     finally:
@@ -493,7 +500,8 @@ def _save_images(folder: Path, r: FoldResult, before: np.ndarray, after: np.ndar
                  keypoints: dict[str, Any] | None = None, depth: np.ndarray | None = None) -> None:
     """Before and after the fold, and the keypoints the fold used drawn on the before image
     (where they were detected: is a failed fold the keypoints' fault or the fold's?), also
-    as JSON, with the before depth image: a detector can be tried again on the same view."""
+    as JSON, with the before depth image: a detector can be tried again on the same view
+    (the simulator's keypoints of it are ``NNN_START_truth_keypoints.json``)."""
     for name, rgb in (("before", before), ("after", after)):
         _save_image(folder / f"{r.index:03d}_{r.start}_{name}.png", rgb)
     if depth is not None:

@@ -69,6 +69,38 @@ def test_the_table_images_show_the_keypoints_each_fold_was_planned_from(tmp_path
     assert sorted(p.name for p in tmp_path.glob("004_*")) == ["004_crumpled_after.png", "004_crumpled_before.png"]
 
 
+def test_a_fold_tables_views_keep_the_true_keypoints_for_keypoint_funnelled(tmp_path: Path) -> None:
+    """A fold table run with any detector keeps the simulator's keypoints of each funnelled
+    view beside the ones the folds used: bench/keypoint_funnelled.py scores detectors on it,
+    each view with its fold's outcome; an older truth-detector run still reads."""
+    import importlib.util
+
+    from funnels.robots.base import Observation
+    from funnels.robots.sim.camera import CameraConfig, make_camera
+    from funnels.skills.evaluate import _save_images, _save_truth_keypoints
+
+    camera = make_camera(CameraConfig(), 64)
+    before = Observation(np.full((64, 64, 3), 80, np.uint8), np.full((64, 64), 1.2, np.float32), camera, 0.0,
+                         truth={"category": "shirt", "keypoints": {"left_sleeve": [0.1, 0.05, 0.01]}})
+    learned = {"points": {"left_sleeve": [0.3, 0.0, 0.0]}, "pixels": {"left_sleeve": [5.0, 5.0]}, "detector": "learned"}
+    images = tmp_path / "images"
+    images.mkdir()
+    for index in (3, 4):
+        _save_images(images, FoldResult(index, "funnel"), before.rgb, before.rgb, learned, before.depth)
+    _save_truth_keypoints(images / "003_funnel_truth_keypoints.json", before, {"iou": 0.8})
+    write_fold_results([FoldResult(3, "funnel", success=True), FoldResult(4, "funnel")], tmp_path)
+
+    spec = importlib.util.spec_from_file_location("keypoint_funnelled", REPO / "bench" / "keypoint_funnelled.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    [(task, seen, truth, ok)] = list(bench.views(tmp_path))  # task 4 has no truth: the learned ones are not it
+    assert (task, ok) == (3, True) and np.array_equal(seen.depth, before.depth)
+    assert {n: list(p) for n, p in truth.items()} == {"left_sleeve": [0.1, 0.05, 0.01]}
+    (images / "003_funnel_truth_keypoints.json").unlink()  # a session 10 run: the folds used the truth
+    _save_images(images, FoldResult(3, "funnel"), before.rgb, before.rgb, {**learned, "detector": "truth"}, before.depth)
+    assert [t for t, *_ in bench.views(tmp_path)] == [3]
+
+
 def test_reference_folds_are_found_by_task_file_content_not_path(tmp_path: Path) -> None:
     from funnels.skills.evaluate import _reference_path
 
