@@ -103,6 +103,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--primitives", default="both", choices=["both", "fling", "pick_place"])
     e.add_argument("--steps", type=int, default=10, help="actions per episode (paper: 10)")
     e.add_argument("--n", type=int, help="only the first N tasks")
+    e.add_argument("--only", type=task_list, metavar="I,J,...", help="only these tasks (indices in the file)")
     e.add_argument("--workers", type=int, default=2, help="parallel sim workers on Ray; 0: in this process")
     e.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
     e.add_argument("--out", type=Path, help="results folder (default runs/eval-funnel-<time>), rewritten after "
@@ -128,6 +129,7 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--detector", default="template", choices=["template", "learned", "truth"],
                    help="keypoint detector the folds use")
     f.add_argument("--n", type=int, help="only the first N tasks")
+    f.add_argument("--only", type=task_list, metavar="I,J,...", help="only these tasks (indices in the file)")
     f.add_argument("--workers", type=int, default=2, help="parallel sim workers on Ray; 0: in this process")
     f.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
     f.add_argument("--images", action="store_true", help="also write before/after-fold camera images")
@@ -301,6 +303,17 @@ def cmd_tasks_generate(args: argparse.Namespace) -> int:
     return EXIT_SUCCESS
 
 
+def task_list(text: str) -> list[int]:
+    """``--only 5,7,9``: task indices."""
+    try:
+        indices = [int(i) for i in text.split(",") if i.strip()]
+    except ValueError:
+        indices = []
+    if not indices or min(indices) < 0:
+        raise argparse.ArgumentTypeError(f"expected comma-separated task indices (e.g. 5,7,9), got {text!r}")
+    return indices
+
+
 def policy_spec(text: str) -> Any:
     """``expert`` or ``value_maps:CHECKPOINT`` as the tree's policy spec."""
     name, _, arg = text.partition(":")
@@ -319,12 +332,12 @@ def cmd_eval_funnel(args: argparse.Namespace) -> int:
     if args.resume and args.out is None:
         raise BadInput("--resume needs --out: the folder of the evaluation to go on with")
     try:
-        results = evaluate.evaluate_funnel(str(args.tasks), n=args.n, workers=args.workers,
+        results = evaluate.evaluate_funnel(str(args.tasks), n=args.n, indices=args.only, workers=args.workers,
                                            ray_address=args.ray_address, out=out, resume=args.resume,
                                            policy=policy_spec(args.policy), primitives=args.primitives,
                                            steps=args.steps, backend={"category": args.category},
                                            images=str((out / "images").resolve()) if args.images else None)
-    except ValueError as exc:  # --resume on a folder of another run
+    except ValueError as exc:  # --resume on a folder of another run, --only past the file's end
         raise BadInput(str(exc)) from None
     summary = evaluate.summarise(results)
     label = f"{args.policy}/{args.primitives}"
@@ -359,14 +372,14 @@ def cmd_eval_fold(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / f"eval-fold-{time.strftime('%Y%m%d-%H%M%S')}"
     start = time.monotonic()
     try:
-        results = evaluate.evaluate_fold(str(args.tasks), n=args.n, workers=args.workers,
+        results = evaluate.evaluate_fold(str(args.tasks), n=args.n, indices=args.only, workers=args.workers,
                                          ray_address=args.ray_address, starts=starts, policy=policy_spec(args.policy),
                                          steps=args.steps, fling_steps=args.fling_steps,
                                          funnel_attempts=args.funnel_attempts, detector=args.detector, out=out,
                                          resume=args.resume,
                                          images=str((out / "images").resolve()) if args.images else None,
                                          references=str((out / "references").resolve()))
-    except ValueError as exc:  # --resume on a folder of another run
+    except ValueError as exc:  # --resume on a folder of another run, --only past the file's end
         raise BadInput(str(exc)) from None
     print(evaluate.format_fold_table(evaluate.summarise_fold(results)))
     broken = [r for r in results if r.error]

@@ -111,8 +111,8 @@ def _save_truth_keypoints(path: Path, obs: Any, metrics: dict[str, Any] | None =
 
 def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_address: str | None = None,
                     progress: bool = True, out: Path | None = None, resume: bool = False,
-                    **episode: Any) -> list[EpisodeResult]:
-    """Every task of the file (or the first ``n``), in parallel workers.
+                    indices: Sequence[int] | None = None, **episode: Any) -> list[EpisodeResult]:
+    """Every task of the file (or the first ``n``, or those in ``indices``), in parallel workers.
 
     ``out``: episodes.csv and episodes.json there are rewritten after every episode, so
     Ctrl-C keeps what ran. ``resume``: the episodes already in ``out`` are kept and only
@@ -122,8 +122,7 @@ def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_a
     """
     from funnels.robots.sim.tasks import load_tasks
 
-    count = len(load_tasks(tasks))
-    indices = list(range(count if n is None else min(n, count)))
+    indices = task_indices(tasks, len(load_tasks(tasks)), n, indices)
     run = run_key(tasks, episode) if out is not None else {}  # reads every source file: only to save
     results = ([r for r in read_results(out, run, finished=set(indices)) if r.index in indices]
                if resume and out is not None else [])
@@ -141,6 +140,15 @@ def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_a
     if bar is not None:
         bar.close()
     return sorted(results, key=lambda r: r.index)
+
+
+def task_indices(tasks: str, count: int, n: int | None, indices: Sequence[int] | None) -> list[int]:
+    """The tasks an evaluation runs: ``indices`` (checked against the file), else the first ``n``."""
+    if indices is None:
+        return list(range(count if n is None else min(n, count)))
+    if any(not 0 <= i < count for i in indices):
+        raise ValueError(f"task indices {sorted(set(indices))} are not all in {tasks} (it holds {count} tasks)")
+    return sorted(set(indices))
 
 
 def run_key(tasks: str, episode: dict[str, Any]) -> dict[str, Any]:
@@ -532,10 +540,7 @@ def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = F
 
     count = len(load_tasks(tasks))
     path = str(Path(tasks).resolve())
-    if indices is None:
-        indices = list(range(count if n is None else min(n, count)))
-    elif any(not 0 <= i < count for i in indices):
-        raise ValueError(f"task indices {sorted(set(indices))} are not all in {tasks} (it holds {count} tasks)")
+    indices = task_indices(tasks, count, n, indices)
     jobs = [(path, i, s) for s in starts for i in indices]
     wanted = {job[1:] for job in jobs}
     run = run_key(tasks, episode) if out is not None else {}

@@ -185,6 +185,35 @@ def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path:
         evaluate.read_results(out, evaluate.run_key(tasks, {"steps": 10}), finished={0, 1, 2, 3})
 
 
+def test_an_evaluation_can_run_chosen_tasks_again(tmp_path: Path, monkeypatch, capsys) -> None:
+    """`funnels eval funnel|fold --only 2,0`: those tasks only (a task that went wrong in a
+    table, run again alone); an index the file does not hold is bad input, before anything runs."""
+    from funnels.behaviours import cli
+    from funnels.skills import evaluate
+
+    tasks = str(stand_in_tasks(tmp_path / "tasks.npz", 3))
+    ran: list[int] = []
+
+    def episode(path: str, index: int, **settings) -> evaluate.EpisodeResult:
+        ran.append(index)
+        return evaluate.EpisodeResult(index, [{"iou": 0.5}], 1.0)
+
+    monkeypatch.setattr(evaluate, "run_funnel_episode", episode)
+    assert cli.main(["eval", "funnel", "--tasks", tasks, "--only", "2,0", "--workers", "0",
+                     "--out", str(tmp_path / "out")]) == 0
+    assert ran == [0, 2]
+    assert [r["task"] for r in csv.DictReader((tmp_path / "out" / "episodes.csv").open())] == ["0", "0", "2", "2"]
+    capsys.readouterr()
+    for command in ("funnel", "fold"):
+        assert cli.main(["eval", command, "--tasks", tasks, "--only", "1,3", "--workers", "0",
+                         "--out", str(tmp_path / command)]) == 2
+        assert "task indices [1, 3] are not all in" in capsys.readouterr().err
+        with pytest.raises(SystemExit):
+            cli.main(["eval", command, "--tasks", tasks, "--only", "one"])
+        assert "--only: expected comma-separated task indices (e.g. 5,7,9), got 'one'" in capsys.readouterr().err
+    assert ran == [0, 2]
+
+
 def funnel_table_on_two_stand_ins(tmp_path: Path, out: Path, monkeypatch) -> Callable[..., None]:
     """``table(*flags)`` runs bench/funnel_table.py's main on two stand-in hard shirts, in
     this process, hard rows only, into ``out``."""
