@@ -53,7 +53,7 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="validate and run a tree")
     p.add_argument("tree", type=Path)
-    p.add_argument("--backend", default="sim", help="sim (default), ur5, null")
+    p.add_argument("--backend", default="sim", help="sim (default), ur5, ur5-sim (the UR5 backend on a simulated cell), null")
     p.add_argument("--config", type=Path, help="backend config file (YAML)")
     p.add_argument("--seed", type=int, default=0, help="seed for the backend and random choices")
     p.add_argument("--max-ticks", type=int, default=100_000, help="stop after this many ticks")

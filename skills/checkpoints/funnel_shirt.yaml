@@ -1,6 +1,6 @@
 # Training config of skills/checkpoints/funnel_shirt.pt, a CPU-sized shirt funnel policy.
 # Trained with:  funnels train funnel --config skills/checkpoints/funnel_shirt.yaml --out runs/funnel_shirt
-# (see README "Training the funnel policy"). Where it departs from the paper's values
+# (stopped after 14 episodes: add --max-episodes 14; see README "The learned policy"). Where it departs from the paper's values
 # (configs/train_funnel.yaml), the comment says why: this run has ~40 CPU minutes, the
 # paper 12,500 episodes on 4 GPUs for 2 days.
 category: shirt
