@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,6 +17,7 @@ import pytest
 
 from funnels.behaviours import runner
 from funnels.behaviours.cli import main
+from funnels.behaviours.errors import TreeError
 from funnels.behaviours.loader import load_tree
 from funnels.behaviours.registry import REGISTRY
 from funnels.behaviours.spec import json_schema
@@ -337,3 +339,22 @@ def test_third_party_behaviours_register_through_entry_points(tmp_path: Path) ->
 def test_every_shipped_tree_validates(capsys) -> None:
     trees = sorted(str(p) for p in (REPO / "trees").glob("**/*.yaml"))
     assert main(["validate", *trees]) == 0, capsys.readouterr().err
+
+
+
+def test_the_readmes_own_task_is_the_shipped_two_poses_tree(tmp_path: Path) -> None:
+    """README "Writing your own task" shows trees/two_poses.yaml as it is (the test above
+    validates it), and the errors it quotes for two typos are what the loader says."""
+    section = (REPO / "README.md").read_text().split("### Writing your own task", 1)[1]
+    shown = section.split("```yaml\n", 1)[1].split("```", 1)[0]
+    assert shown == (REPO / "trees" / "two_poses.yaml").read_text()
+    after = section.split("```yaml\n", 1)[1].split("```", 1)[1]  # the text after the tree
+    quoted = after.split("```\n", 2)[1].strip().splitlines()
+    broken = shown.replace("- reset_garment", "- reset_garmnet").replace(
+        'until: {iou: 0.75}, metrics: "{turned}"', 'untill: {iou: 0.75}, metrics: "{turned}"')
+    shutil.copytree(REPO / "trees" / "subtrees", tmp_path / "subtrees")
+    (tmp_path / "two_poses.yaml").write_text(broken)
+    with pytest.raises(TreeError) as exc:
+        load_tree(tmp_path / "two_poses.yaml")
+    said = [str(d).split("two_poses.yaml:", 1)[1] for d in exc.value.diagnostics]
+    assert said == [line.split("two_poses.yaml:", 1)[1] for line in quoted]
