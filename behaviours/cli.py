@@ -102,8 +102,9 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--policy", default="expert", help="expert, or value_maps:CHECKPOINT")
     e.add_argument("--primitives", default="both", choices=["both", "fling", "pick_place"])
     e.add_argument("--steps", type=int, default=10, help="actions per episode (paper: 10)")
-    e.add_argument("--n", type=int, help="only the first N tasks")
-    e.add_argument("--only", type=task_list, metavar="I,J,...", help="only these tasks (indices in the file)")
+    which = e.add_mutually_exclusive_group()
+    which.add_argument("--n", type=int, help="only the first N tasks")
+    which.add_argument("--only", type=task_list, metavar="I,J,...", help="only these tasks (indices in the file)")
     e.add_argument("--workers", type=int, default=2, help="parallel sim workers on Ray; 0: in this process")
     e.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
     e.add_argument("--out", type=Path, help="results folder (default runs/eval-funnel-<time>), rewritten after "
@@ -128,8 +129,9 @@ def _parser() -> argparse.ArgumentParser:
                         "as trees/subtrees/funnel_keypoints.yaml")
     f.add_argument("--detector", default="template", choices=["template", "learned", "truth"],
                    help="keypoint detector the folds use")
-    f.add_argument("--n", type=int, help="only the first N tasks")
-    f.add_argument("--only", type=task_list, metavar="I,J,...", help="only these tasks (indices in the file)")
+    which = f.add_mutually_exclusive_group()
+    which.add_argument("--n", type=int, help="only the first N tasks")
+    which.add_argument("--only", type=task_list, metavar="I,J,...", help="only these tasks (indices in the file)")
     f.add_argument("--workers", type=int, default=2, help="parallel sim workers on Ray; 0: in this process")
     f.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
     f.add_argument("--images", action="store_true", help="also write before/after-fold camera images")

@@ -18,7 +18,7 @@ funnel table: ``NNN_final.png``, ``_final_depth.npy``,
 ``_final_keypoints.json``), it runs the template and learned detectors on the same view and
 prints, per keypoint, the mean and largest distance on the table (cm) and the mean offset
 along the body axis (+: towards the waist), then one summary line. ``--min-iou`` keeps the
-funnel table's views whose final IoU reached it (a fold starts at 0.75).
+views whose IoU reached it (a funnel table's final views; a fold table's start at 0.75).
 """
 
 from __future__ import annotations
@@ -119,8 +119,8 @@ def main(folder: Path, min_iou: float = 0.0, drawn: Path | None = None) -> int:
         if drawn is not None:
             draw(drawn / f"{task:03d}.png", obs, truth, seen)
     if not count:
-        print(f"no funnelled views with the simulator's keypoints in {folder} (run bench/fold_table.py with "
-              "--starts funnel --detector truth, or bench/funnel_table.py, first)", file=sys.stderr)
+        print(f"no funnelled views with the simulator's keypoints in {folder} (run bench/fold_table.py "
+              "--starts funnel, or bench/funnel_table.py, first)", file=sys.stderr)
         return 1
     print(f"{'task':>5} {'fold':>7} " + " ".join(f"{d + ' cm':>12}" for d in DETECTORS))
     for row in per_task:
@@ -142,7 +142,7 @@ def main(folder: Path, min_iou: float = 0.0, drawn: Path | None = None) -> int:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folder", type=Path, help="a fold table's --out, or a funnel table's images of one row")
-    parser.add_argument("--min-iou", type=float, default=0.0, help="funnel table: only views that reached it")
+    parser.add_argument("--min-iou", type=float, default=0.0, help="only views whose IoU reached it")
     parser.add_argument("--draw", type=Path, help="write each view with the true and detected keypoints here")
     args = parser.parse_args()
     sys.exit(main(args.folder, args.min_iou, args.draw))

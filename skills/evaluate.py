@@ -124,8 +124,9 @@ def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_a
 
     indices = task_indices(tasks, len(load_tasks(tasks)), n, indices)
     run = run_key(tasks, episode) if out is not None else {}  # reads every source file: only to save
-    results = ([r for r in read_results(out, run, finished=set(indices)) if r.index in indices]
-               if resume and out is not None else [])
+    stored = read_results(out, run, finished=set(indices)) if resume and out is not None else []
+    results = [r for r in stored if r.index in indices]
+    others = [r for r in stored if r.index not in indices]  # the row's other tasks: written back as they were
     done = {r.index for r in results}
     if resume and out is not None and done >= set(indices):
         return sorted(results, key=lambda r: r.index)  # finished already (perhaps at an older code version)
@@ -136,7 +137,7 @@ def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_a
         results.append(result)
         _tick(bar, result)
         if out is not None:
-            write_results(sorted(results, key=lambda r: r.index), out, run)
+            write_results(sorted(others + results, key=lambda r: r.index), out, run)
     if bar is not None:
         bar.close()
     return sorted(results, key=lambda r: r.index)
@@ -476,9 +477,10 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         result.success = bool(fold["success"]) and not result.fold_error  # as the tree: it stops there
         result.r_unf, result.r_ca, result.flipped = fold["r_unf"], fold["r_ca"], bool(fold.get("flipped"))
         if images:
-            _save_images(Path(images), result, before.rgb, sim.observe().rgb, used, before.depth)
-            _save_truth_keypoints(Path(images) / f"{index:03d}_{start}_truth_keypoints.json", before,
-                                  {"iou": result.iou})
+            # The simulator's keypoints only of a view the folds started from: a funnel that
+            # never converged is not a funnelled view to score a detector on.
+            _save_images(Path(images), result, before.rgb, sim.observe().rgb, used, before.depth,
+                         truth=before if used is not None else None)
     except Exception as exc:  # one broken episode must not end the evaluation
         result.error = f"{type(exc).__name__}: {exc}"
     finally:
@@ -505,13 +507,17 @@ def _ran(result: Any) -> Any:
 
 
 def _save_images(folder: Path, r: FoldResult, before: np.ndarray, after: np.ndarray,
-                 keypoints: dict[str, Any] | None = None, depth: np.ndarray | None = None) -> None:
+                 keypoints: dict[str, Any] | None = None, depth: np.ndarray | None = None,
+                 truth: Any = None) -> None:
     """Before and after the fold, and the keypoints the fold used drawn on the before image
     (where they were detected: is a failed fold the keypoints' fault or the fold's?), also
-    as JSON, with the before depth image: a detector can be tried again on the same view
-    (the simulator's keypoints of it are ``NNN_START_truth_keypoints.json``)."""
+    as JSON, with the before depth image: a detector can be tried again on the same view.
+    ``truth``: the before observation, whose simulator keypoints go to
+    ``NNN_START_truth_keypoints.json`` (what bench/keypoint_funnelled.py scores against)."""
     for name, rgb in (("before", before), ("after", after)):
         _save_image(folder / f"{r.index:03d}_{r.start}_{name}.png", rgb)
+    if truth is not None:
+        _save_truth_keypoints(folder / f"{r.index:03d}_{r.start}_truth_keypoints.json", truth, {"iou": r.iou})
     if depth is not None:
         np.save(folder / f"{r.index:03d}_{r.start}_before_depth.npy", depth.astype(np.float32))
     if keypoints:

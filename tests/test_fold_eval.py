@@ -77,7 +77,7 @@ def test_a_fold_tables_views_keep_the_true_keypoints_for_keypoint_funnelled(tmp_
 
     from funnels.robots.base import Observation
     from funnels.robots.sim.camera import CameraConfig, make_camera
-    from funnels.skills.evaluate import _save_images, _save_truth_keypoints
+    from funnels.skills.evaluate import _save_images
 
     camera = make_camera(CameraConfig(), 64)
     before = Observation(np.full((64, 64, 3), 80, np.uint8), np.full((64, 64), 1.2, np.float32), camera, 0.0,
@@ -85,9 +85,8 @@ def test_a_fold_tables_views_keep_the_true_keypoints_for_keypoint_funnelled(tmp_
     learned = {"points": {"left_sleeve": [0.3, 0.0, 0.0]}, "pixels": {"left_sleeve": [5.0, 5.0]}, "detector": "learned"}
     images = tmp_path / "images"
     images.mkdir()
-    for index in (3, 4):
-        _save_images(images, FoldResult(index, "funnel"), before.rgb, before.rgb, learned, before.depth)
-    _save_truth_keypoints(images / "003_funnel_truth_keypoints.json", before, {"iou": 0.8})
+    _save_images(images, FoldResult(3, "funnel", iou=0.8), before.rgb, before.rgb, learned, before.depth, truth=before)
+    _save_images(images, FoldResult(4, "funnel"), before.rgb, before.rgb, learned, before.depth)  # not funnelled
     write_fold_results([FoldResult(3, "funnel", success=True), FoldResult(4, "funnel")], tmp_path)
 
     spec = importlib.util.spec_from_file_location("keypoint_funnelled", REPO / "bench" / "keypoint_funnelled.py")

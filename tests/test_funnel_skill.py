@@ -203,6 +203,11 @@ def test_an_evaluation_can_run_chosen_tasks_again(tmp_path: Path, monkeypatch, c
                      "--out", str(tmp_path / "out")]) == 0
     assert ran == [0, 2]
     assert [r["task"] for r in csv.DictReader((tmp_path / "out" / "episodes.csv").open())] == ["0", "0", "2", "2"]
+    # Into the same folder with --resume: the others stay in it.
+    assert cli.main(["eval", "funnel", "--tasks", tasks, "--only", "1", "--workers", "0", "--resume",
+                     "--out", str(tmp_path / "out")]) == 0
+    assert ran == [0, 2, 1]
+    assert [r["task"] for r in csv.DictReader((tmp_path / "out" / "episodes.csv").open())][::2] == ["0", "1", "2"]
     capsys.readouterr()
     for command in ("funnel", "fold"):
         assert cli.main(["eval", command, "--tasks", tasks, "--only", "1,3", "--workers", "0",
@@ -211,7 +216,7 @@ def test_an_evaluation_can_run_chosen_tasks_again(tmp_path: Path, monkeypatch, c
         with pytest.raises(SystemExit):
             cli.main(["eval", command, "--tasks", tasks, "--only", "one"])
         assert "--only: expected comma-separated task indices (e.g. 5,7,9), got 'one'" in capsys.readouterr().err
-    assert ran == [0, 2]
+    assert ran == [0, 2, 1]  # nothing more ran
 
 
 def funnel_table_on_two_stand_ins(tmp_path: Path, out: Path, monkeypatch) -> Callable[..., None]:

@@ -341,7 +341,6 @@ def test_every_shipped_tree_validates(capsys) -> None:
     assert main(["validate", *trees]) == 0, capsys.readouterr().err
 
 
-
 def test_the_readmes_own_task_is_the_shipped_two_poses_tree(tmp_path: Path) -> None:
     """README "Writing your own task" shows trees/two_poses.yaml as it is (the test above
     validates it), and the errors it quotes for two typos are what the loader says."""

@@ -102,6 +102,7 @@ class ExpertPolicy:
         self.candidate_separations = (min_grasp_separation, *wider_grasps)
         self.max_correction_checks = max_correction_checks
         self.last_info: dict[str, Any] = {}
+        self._passed_over = False
 
     def act(self, obs: Observation, target: Pose2D, *, primitives: Sequence[str] = ("fling", "pick_place"),
             refused: Sequence[Action] = (), feasible: Callable[[Action], str | None] | None = None) -> Action:
@@ -135,7 +136,8 @@ class ExpertPolicy:
                 return action
             if "fling" not in primitives:
                 raise ValueError("no correction left above min_correction and flinging is not allowed")
-            why = "no feasible correction"
+            if self._passed_over:
+                why = "no feasible correction"
         if refused and isinstance(refused[-1], Fling) and "pick_place" in primitives and len(refused) == 1:
             # The fling was out of reach: drag the garment towards the target first.
             self.last_info = {"primitive": "pick_place", "iou": mask_iou, "why": "recentre"}
@@ -238,14 +240,18 @@ class ExpertPolicy:
         once the checks are spent, the next candidate is offered unchecked (the backend says
         why if it must) or, without ``offer_unchecked``, there is no correction (None)."""
         checks = [self.max_correction_checks]
+        self._passed_over = False  # did the dry run (or its budget) rule out a candidate?
 
         def ok(action: Action | None) -> bool:
             if action is None or feasible is None:
                 return action is not None
             if checks[0] <= 0:
+                self._passed_over = not offer_unchecked
                 return offer_unchecked
             checks[0] -= 1
-            return feasible(action) is None
+            passed = feasible(action) is None
+            self._passed_over |= not passed
+            return passed
 
         drags: list[DualPickPlace | None] = []
 
