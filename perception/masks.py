@@ -13,6 +13,8 @@ larger than the garment), in simulation and on the real table alike.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -107,8 +109,10 @@ def cloth_mask(
     close_px: int = 5,
     min_area: float = 1e-3,
     border: int = 8,
+    also_background: Sequence[Color] = (),
 ) -> NDArray[np.bool_]:
-    """Cloth mask of a top-down RGB image: pixels whose colour differs from the table's.
+    """Cloth mask of a top-down RGB image: pixels whose colour differs from the table's
+    (and from every colour in ``also_background``: an ironing board is not cloth).
 
     Args:
         rgb: (H, W, 3) RGB image, uint8 or float in [0, 1].
@@ -120,6 +124,7 @@ def cloth_mask(
         close_px: Closing diameter filling pinholes (0 for none).
         min_area: Connected blobs smaller than this fraction of the image are dropped.
         border: Border width used when estimating the table colour.
+        also_background: Further 0-255 RGB colours that are not cloth (a board, a tray).
 
     Returns:
         (H, W) bool mask, True on cloth.
@@ -130,6 +135,8 @@ def cloth_mask(
     if blur > 1:
         img = cv2.medianBlur(img, blur | 1)
     mask = (color_distance(img, table_color, lightness_weight=lightness_weight) > threshold)
+    for colour in also_background:
+        mask &= color_distance(img, colour, lightness_weight=lightness_weight) > threshold
     mask = mask.astype(np.uint8)
     if open_px > 1:
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _disk(open_px))

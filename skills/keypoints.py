@@ -55,8 +55,8 @@ from funnels.perception.keypoint_model import (
     snap_along_normals,
     snap_to_mask,
 )
-from funnels.perception.masks import cloth_mask
 from funnels.robots.base import CameraModel, Observation, PrivilegedStateMissing, require_truth
+from funnels.skills.measure import observed_mask
 
 CHECKPOINTS = Path(__file__).parent / "checkpoints"
 """Where the shipped checkpoints live (``keypoints_{category}.pt``)."""
@@ -119,7 +119,6 @@ def detect_keypoints(
         CheckpointError: the learned detector's checkpoint cannot be used.
         PrivilegedStateMissing: ``truth`` (or no ``category``) on a backend without truth.
     """
-    truth = obs.truth or {}
     if category is None:
         category = str(require_truth(obs, "category", "detect_keypoints without 'category'"))
     names = names_for(category)
@@ -128,7 +127,7 @@ def detect_keypoints(
         missing = [n for n in names if n not in kp]
         if missing:
             raise KeypointError(f"the simulator reports no {', '.join(missing)}")
-    mask = cloth_mask(obs.rgb, table_color=truth.get("table_rgb"))
+    mask = observed_mask(obs)
     if not mask.any():
         raise KeypointError("no cloth in view")
     m_per_px = obs.camera.metres_per_pixel()

@@ -28,8 +28,10 @@ def goal_mask(obs: Observation, target: Pose2D) -> np.ndarray:
 
 
 def observed_mask(obs: Observation) -> np.ndarray:
-    """The cloth mask from the RGB image alone, as a real robot sees it."""
-    return cloth_mask(obs.rgb, table_color=(obs.truth or {}).get("table_rgb"))
+    """The cloth mask from the RGB image alone, as a real robot sees it (the sim says which
+    colours are table and board, which a robot's config would)."""
+    truth = obs.truth or {}
+    return cloth_mask(obs.rgb, table_color=truth.get("table_rgb"), also_background=truth.get("background_rgb", ()))
 
 
 def measure(obs: Observation, target: Pose2D, *, alpha: float = PAPER_ALPHA, tau: float = PAPER_TAU,

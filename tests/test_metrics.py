@@ -100,6 +100,21 @@ def test_cleanup_is_what_removes_the_noise() -> None:
     assert iou(clean, truth) > iou(raw, truth)
 
 
+def test_an_ironing_board_is_not_cloth() -> None:
+    """The sim's board colour under part of the scene: with it named, the mask is the cloth
+    alone (without, the board counts as cloth, and an ironing funnel's IoU never reached
+    its threshold)."""
+    from funnels.robots.sim.camera import BOARD_RGB
+
+    img, truth = synthetic_scene(3)
+    board = np.zeros(truth.shape, bool)
+    board[:, 20:160] = True
+    noise = np.random.default_rng(3).normal(0, 12.0, img.shape)
+    img[board & ~truth] = np.clip(np.rint(BOARD_RGB + noise[board & ~truth]), 0, 255)
+    assert iou(cloth_mask(img, TABLE), truth) < 0.7
+    assert iou(cloth_mask(img, TABLE, also_background=[BOARD_RGB]), truth) >= 0.95
+
+
 def test_a_shadow_on_the_table_is_not_cloth() -> None:
     img, truth = synthetic_scene(2)
     shade = np.zeros(truth.shape, bool)

@@ -8,7 +8,8 @@ Privileged ``Observation.truth`` keys: ``mask`` (H, W) bool, ``goal_mask``, ``ve
 ``keypoint_ids`` {name: vertex id}, ``category``, ``mirror_index`` (N,), ``turn_index`` (N,),
 ``canonical_size`` (w, h) m of the settled canonical, ``triangles``, ``face_layer``,
 ``vertex_layer``, ``goal_pose`` (x, y, theta), ``instance_seed``, ``split``,
-``arm_joints`` {arm: (6,)}, ``settled`` (bool), ``table_rgb``.
+``arm_joints`` {arm: (6,)}, ``settled`` (bool), ``table_rgb``, ``background_rgb`` (the
+board's colour, in the ironing scene).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from ..base import (
 )
 from ..kinematics import ARMS, DualArm, KinematicsConfig
 from ..plans import PlanConfig, plan_action
-from .camera import BACK_RGB, FRONT_RGB, TABLE_RGB, CameraConfig, make_camera, render
+from .camera import BACK_RGB, BOARD_RGB, FRONT_RGB, TABLE_RGB, CameraConfig, make_camera, render
 from .garments import BACK, Garment
 from .primitives import ClothMonitor, FaultLimits, SettleConfig, SimMotion
 from .tasks import GenerationConfig, Task, make_task
@@ -235,6 +236,7 @@ class SimBackend:
             arm_joints={a: q.copy() for a, q in self._q.items()},
             settled=self.monitor.settled,
             table_rgb=TABLE_RGB,
+            background_rgb=(BOARD_RGB,) if board is not None else (),  # not cloth either
         )
         return Observation(rgb=rgb, depth=depth, camera=cam, time=self._clock, truth=truth)
 
