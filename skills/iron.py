@@ -3,7 +3,13 @@
 The garment is first canonicalize-aligned to a pose that lays one side on the board (the
 tree does that with ``canonicalize_align``); this skill then runs one stroke along the
 board and back with the iron-holding arm, with no perception. On the sim it also measures
-the result: the fraction of that side's cloth that lay flat on the board during the stroke.
+the result: the fraction of each of the garment's halves that lay flat on the board.
+
+Which half that is, is the cloth's own (its left: canonical x < 0), not the one the
+funnel meant: the funnel's reward counts a mirrored garment (turned over) as canonical,
+and a turned-over shirt laid for its left side puts its right half on the board. So each
+stroke measures both halves and the result keeps the best of all strokes per half: after
+``iron_shirt.yaml`` it says whether both halves were ironed, or one twice.
 """
 
 from __future__ import annotations
@@ -17,30 +23,34 @@ from funnels.behaviours.registry import Output, register
 from funnels.robots.base import IronStroke, Observation
 from funnels.skills.motion import ActionSkill
 
+HALVES = ("left", "right")
+
 
 class Board(BaseModel):
     """The ironing board in the table frame (defaults: the sim's ironing scene)."""
 
     model_config = ConfigDict(extra="forbid")
-    center: tuple[float, float] = (0.0, 0.18)
-    size: tuple[float, float] = Field((0.9, 0.3), description="(along x, along y) in m")
-    height: float = 0.04
+    center: tuple[float, float] = (0.0, 0.0)
+    size: tuple[float, float] = Field((0.3, 0.7), description="(along x, along y) in m; the stroke runs "
+                                                               "along the longer")
+    height: float = Field(0.0, description="its top above the table (m); the sim's is a mat flush with it")
 
 
 class IronParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    side: Literal["left", "right"] = Field(description="the garment's side on the board")
+    side: Literal["left", "right"] = Field(description="the side the funnel laid on the board (for the log)")
     board: Board = Field(Board(), description="where the board is")
     margin: float = Field(0.08, ge=0, description="stroke ends this far inside the board's ends (m)")
-    result: str = Output("{ironed}", description="{side: fraction of that side flat on the board} (sim)")
+    result: str = Output("{ironed}", description="{left, right: the most of that half of the garment flat on "
+                                                 "the board in any stroke so far} (sim)")
 
 
-def flat_on_board(obs: Observation, board: Board, side: str, tolerance: float = 0.02) -> float | None:
-    """Fraction of the side's vertices lying flat on the board (None without sim truth).
-
-    The side is the garment's own: canonical x < 0 for ``left``, measured on the goal shape
-    so it does not depend on where the cloth went.
-    """
+def flat_on_board(obs: Observation, board: Board, tolerance: float = 0.03) -> dict[str, float] | None:
+    """Per half of the garment (its own: canonical x < 0 is ``left``, measured on the goal
+    shape so it does not depend on where the cloth went), the fraction of its vertices
+    lying flat on the board: over it and within ``tolerance`` of its top (a flat two-layer
+    shirt in the sim lies 1-4 cm up, seams and all; a crumpled one piles higher). None
+    without sim truth."""
     truth = obs.truth or {}
     if "vertices" not in truth or "goal_vertices" not in truth:
         return None
@@ -48,12 +58,12 @@ def flat_on_board(obs: Observation, board: Board, side: str, tolerance: float = 
     from funnels.robots.base import Pose2D
 
     canonical = canonical_from_goal(truth["goal_vertices"], Pose2D(*truth["goal_pose"]))
-    on_side = canonical[:, 0] < 0 if side == "left" else canonical[:, 0] > 0
-    v = np.asarray(truth["vertices"])[on_side]
+    v = np.asarray(truth["vertices"])
     (cx, cy), (sx, sy) = board.center, board.size
-    inside = (np.abs(v[:, 0] - cx) <= sx / 2) & (np.abs(v[:, 1] - cy) <= sy / 2)
-    flat = np.abs(v[:, 2] - board.height) <= tolerance
-    return float(np.mean(inside & flat)) if len(v) else 0.0
+    on = (np.abs(v[:, 0] - cx) <= sx / 2) & (np.abs(v[:, 1] - cy) <= sy / 2) & \
+        (np.abs(v[:, 2] - board.height) <= tolerance)
+    halves = {"left": canonical[:, 0] < 0, "right": canonical[:, 0] > 0}
+    return {h: float(on[m].mean()) if m.any() else 0.0 for h, m in halves.items()}
 
 
 @register("iron_side", params=IronParams)
@@ -62,19 +72,24 @@ class IronSide(ActionSkill):
 
     def plan(self) -> IronStroke:
         p: IronParams = self.params  # type: ignore[assignment]
-        (cx, cy), (sx, _) = p.board.center, p.board.size
-        half = sx / 2 - p.margin
+        (cx, cy), (sx, sy) = p.board.center, p.board.size
+        axis = np.array([1.0, 0.0]) if sx >= sy else np.array([0.0, 1.0])
+        half = max(sx, sy) / 2 - p.margin
         self.before = self.backend.observe()
-        path = ((cx - half, cy, p.board.height), (cx + half, cy, p.board.height))
-        return IronStroke(path=path)
+        ends = [np.array([cx, cy]) + sign * half * axis for sign in (-1, 1)]
+        return IronStroke(path=tuple((float(e[0]), float(e[1]), p.board.height) for e in ends))
 
     def on_done(self) -> None:
         p: IronParams = self.params  # type: ignore[assignment]
-        fraction = flat_on_board(self.before, p.board, p.side)
-        if fraction is not None:
-            self.log.scalar(f"metrics/ironed_{p.side}", fraction)
-            self.feedback_message = f"{p.side} side: {fraction:.0%} flat on the board"
+        flat = flat_on_board(self.before, p.board)
         path = self.refs["result"]
-        sides = dict(self._bb.get(path)) if self._bb.exists(path) else {}
-        sides[p.side] = fraction  # both sides' strokes accumulate in one entry
-        self.write("result", sides)
+        best = dict(self._bb.get(path)) if self._bb.exists(path) else {}
+        if flat is not None:
+            for h in HALVES:
+                self.log.scalar(f"metrics/ironed_{h}", flat[h])
+                best[h] = max(flat[h], best.get(h) or 0.0)  # every stroke so far
+            self.feedback_message = f"laid for its {p.side} side: " + ", ".join(
+                f"{h} half {flat[h]:.0%} flat on the board" for h in HALVES)
+        else:
+            best.update({h: best.get(h) for h in HALVES})
+        self.write("result", best)

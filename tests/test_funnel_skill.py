@@ -423,3 +423,51 @@ def test_the_coverage_fling_stretches_the_garment_whatever_the_target() -> None:
     assert policy.act(obs, Pose2D(0.2, 0.1, 1.0), primitives=("fling",)) == fling  # blind to the target
     with pytest.raises(ValueError, match="only flings"):
         policy.act(obs, Pose2D(), primitives=("pick_place",))
+
+
+class _LaidOutShirt(NullBackend):
+    """A flat 60 x 50 cm stand-in garment, laid for each ironing stroke in turn as
+    ``layouts`` says: (x offset, turned over?), 1 cm up (the sim's board is a mat flush
+    with the table)."""
+
+    def __init__(self, layouts: list[tuple[float, bool]]) -> None:
+        super().__init__()
+        self.layouts = layouts
+        gx, gy = np.meshgrid(np.linspace(-0.3, 0.3, 31), np.linspace(-0.25, 0.25, 26))
+        self.canonical = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
+
+    def observe(self):
+        obs = super().observe()
+        shift, turned_over = self.layouts[min(len(self.actions), len(self.layouts) - 1)]
+        v = self.canonical.copy()
+        if turned_over:  # the cloth's left half now lies at +x
+            v[:, 0] = -v[:, 0]
+        v[:, 0] += shift
+        v[:, 2] = 0.01
+        obs.truth = {"vertices": v, "goal_vertices": self.canonical, "goal_pose": (0.0, 0.0, 0.0)}
+        return obs
+
+
+@pytest.mark.parametrize("layouts, expected", [
+    ([(0.15, False), (-0.15, False)], {"left": 1.0, "right": 1.0}),
+    # Turned over for the second stroke (the funnel's reward takes the mirror as canonical):
+    # the cloth's left half lies on the board again, and the result says so.
+    ([(0.15, False), (-0.15, True)], {"left": 1.0, "right": 0.0}),
+])
+def test_ironing_reports_which_halves_of_the_garment_were_on_the_board(tmp_path: Path, layouts, expected) -> None:
+    path = tree(tmp_path, """
+        name: t
+        report: [ironed.left, ironed.right]
+        root:
+          sequence:
+            name: both
+            children:
+              - iron_side: {side: left}
+              - iron_side: {side: right}
+    """)
+    backend = _LaidOutShirt(layouts)
+    result = runner.run(load_tree(path), backend, NullLog())
+    assert result.status == "SUCCESS", result.reason
+    assert {k: round(v, 2) for k, v in result.report.items()} == {f"ironed.{k}": v for k, v in expected.items()}
+    # One stroke along the board's length (y; 30 x 70 cm at the centre), 8 cm inside its ends.
+    assert [np.round(a.path, 6).tolist() for a in backend.actions] == [[[0.0, -0.27, 0.0], [0.0, 0.27, 0.0]]] * 2

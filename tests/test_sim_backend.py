@@ -554,17 +554,22 @@ class _Log:
 
 def _ironing_stroke() -> dict:
     """The stroke of the ironing test, run in a fresh process (see below)."""
+    from funnels.skills.measure import observed_mask
+
     b = SimBackend(image_size=64, scene="ironing")
     log = _Log()
     b.attach_log(log)
     try:
         b.reset(make_task("shirt", "canonical", 0, 0, world=b.world, scene="ironing", vertex_budget=240))
-        shape = b.observe().rgb.shape
+        obs = b.observe()
+        shape = obs.rgb.shape
+        seen, true = observed_mask(obs), obs.truth["mask"]
+        mask_iou = float((seen & true).sum() / (seen | true).sum())  # the board is not cloth
         top = b.world.board_top()
-        m = b.start(IronStroke(path=((0.0, 0.18, top), (0.3, 0.18, top))))
+        m = b.start(IronStroke(path=((0.0, -0.15, top), (0.0, 0.15, top))))
         status = run(m)
         moved = np.abs(log.arm_states[len(log.arm_states) // 2]["right"] - log.arm_states[0]["right"]).max()
-        return dict(shape=shape, status=status.name, reason=m.reason, ticks=m.ticks, meshes=len(log.meshes),
+        return dict(shape=shape, mask_iou=mask_iou, status=status.name, reason=m.reason, ticks=m.ticks, meshes=len(log.meshes),
                     last=log.meshes[-1][0], moved=float(moved), finite=bool(np.all(np.isfinite(b.world.vertices()))))
     finally:
         b.close()
@@ -579,6 +584,7 @@ def test_ironing_stroke_and_per_tick_logging() -> None:
     with multiprocessing.get_context("spawn").Pool(1) as pool:
         r = pool.apply(_ironing_stroke)
     assert r["shape"] == (64, 64, 3)
+    assert r["mask_iou"] > 0.9
     assert r["status"] == "SUCCESS", r["reason"]
     assert r["meshes"] >= r["ticks"] and r["last"] == "world/cloth"
     assert r["moved"] > 0.05  # the iron arm's joints were logged as it moved

@@ -1,14 +1,14 @@
 # yaml-language-server: $schema=funnels.schema.json
 name: iron_shirt
 description: >
-  Iron both sides of a shirt: funnel it so its left side lies along the ironing board,
-  stroke along the board and back, then the same for the right side (Cloth Funnels'
+  Iron both sides of a shirt: funnel it so its left half lies on the ironing board,
+  stroke along the board and back, then the same for the right half (Cloth Funnels'
   ironing heuristic: no keypoints, one open-loop stroke per side).
 blackboard:
-  # Turned a quarter turn, the shirt's body runs along the board; its left side (the
-  # garment's own -x half) then lies towards +y, on the board, for theta = -90 deg.
-  left_on_board: {x: 0.0, y: 0.06, theta: -1.5708}
-  right_on_board: {x: 0.0, y: 0.06, theta: 1.5708}
+  # The sim's board runs along y at the table's centre, 30 cm wide: upright and 15 cm to
+  # the right, the shirt's left half (its own -x) lies on it; 15 cm to the left, its right.
+  left_on_board: {x: 0.15, y: 0.0, theta: 0.0}
+  right_on_board: {x: -0.15, y: 0.0, theta: 0.0}
 report: [ironed.left, ironed.right, funnel_left.iou, funnel_right.iou]
 backend:
   sim: {scene: ironing}

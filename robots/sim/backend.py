@@ -203,7 +203,7 @@ class SimBackend:
         v = self.world.vertices()
         g = self.garment
         board = None
-        if self.world.board is not None:
+        if self.world.has_board:
             b = self.world.config.board
             board = (b.center, b.size, b.height)
         rgb, depth, mask = render(cam, v, g.triangles, g.face_layer, board)

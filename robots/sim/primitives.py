@@ -243,10 +243,9 @@ class SimMotion:
                 w.move_gripper(arm, p)
             if self.plan.tool == "iron":
                 sole = pos[self.plan.tool_arm] - np.array([0.0, 0.0, b.plan_config.iron_height])
-                # A teleported box cannot press: it can only squeeze the two layers into the
-                # board, which blew the cloth up (16-37000x stretch, measured). Keep the sole
-                # on top of them; the flat-on-board metric measures the layout, not a force.
-                sole[2] = max(sole[2], w.board_top() + 3 * w.config.material.collision_margin)
+                # The iron does not touch the cloth (SimWorld.load says why): its sole rides
+                # over the layers; the flat-on-board metric measures the layout, not a force.
+                sole[2] = max(sole[2], w.board_top() + w.config.iron_clearance)
                 w.set_iron(sole, self._yaw)
         else:
             self.settle_time += dt

@@ -52,11 +52,21 @@ class Material:
 
 @dataclass
 class IroningBoard:
-    """A board on the table (a kinematic box): centre (x, y), size (x, y), height."""
+    """The ironing surface on the table: centre (x, y), size (x, y), height.
 
-    center: tuple[float, float] = (0.0, 0.18)
-    size: tuple[float, float] = (0.9, 0.3)
-    height: float = 0.04
+    It runs along y, across the line between the arms' bases: a shirt funnelled upright
+    (heading 0, the expert's best pose) 15 cm to either side lays one half on it. A board
+    along x would need the shirt a quarter turn round, and a fling to that pose swings
+    along the arms' base line, out of their reach.
+
+    Height 0 (the default) is a mat flush with the table: drawn in its own colour, no body
+    of its own. A raised board (height > 0, a kinematic box) doubles the cost of every
+    physics step with cloth on it (4.7 -> 10.6 s per simulated second, measured) and the
+    cloth caught on its edges in spiky tangles the fault monitor did not flag."""
+
+    center: tuple[float, float] = (0.0, 0.0)
+    size: tuple[float, float] = (0.3, 0.7)
+    height: float = 0.0
 
 
 @dataclass
@@ -69,6 +79,8 @@ class WorldConfig:
         material: cloth parameters.
         board: the ironing board used by scenes that ask for one.
         iron_size: the iron's box (x, y, z) in metres.
+        iron_clearance: the lowest the iron's sole goes above the board (m): over the
+            layers of a flat shirt (it does not touch the cloth, see ``load``).
         drop_height: height of the canonical mesh's back layer at load.
         table_thickness: the table slab's thickness (m).
         table_friction: the table's lateral friction; Bullet multiplies it with the
@@ -83,6 +95,7 @@ class WorldConfig:
     material: Material = field(default_factory=Material)
     board: IroningBoard = field(default_factory=IroningBoard)
     iron_size: tuple[float, float, float] = (0.16, 0.09, 0.05)
+    iron_clearance: float = 0.03
     drop_height: float = 0.012
     table_thickness: float = 1.0
     table_friction: float = 1.25
@@ -105,6 +118,7 @@ class SimWorld:
         self.grasped: dict[str, np.ndarray] = {}
         self.iron: int | None = None
         self.board: int | None = None
+        self.has_board = False
         self.steps = 0
         self._dt = self.config.time_step
 
@@ -137,7 +151,8 @@ class SimWorld:
         p.changeDynamics(self.table, -1, lateralFriction=cfg.table_friction, physicsClientId=cid)
         self.scene = scene
         self.board = self.iron = None
-        if scene == "ironing":
+        self.has_board = scene == "ironing"
+        if self.has_board and cfg.board.height > 0:
             b = cfg.board
             shape = p.createCollisionShape(
                 p.GEOM_BOX, halfExtents=[b.size[0] / 2, b.size[1] / 2, b.height / 2], physicsClientId=cid
@@ -145,10 +160,12 @@ class SimWorld:
             self.board = p.createMultiBody(
                 0, shape, basePosition=[b.center[0], b.center[1], b.height / 2], physicsClientId=cid
             )
-            ishape = p.createCollisionShape(
-                p.GEOM_BOX, halfExtents=[s / 2 for s in cfg.iron_size], physicsClientId=cid
-            )
-            self.iron = p.createMultiBody(0, ishape, basePosition=[0, 0, 1.5], physicsClientId=cid)
+        if self.has_board:
+            # A pose without a collision shape: the iron passes over the cloth. pybullet's
+            # cloth cannot take a pressing box: a teleported one blew a funnelled shirt up
+            # mid-stroke (the folds stand 5-8 cm), and one with mass on a force-limited hold
+            # passed or blew up by the force chosen (2, 5, 30 N, measured).
+            self.iron = p.createMultiBody(0, -1, basePosition=[0, 0, 1.5], physicsClientId=cid)
         # pybullet loads soft bodies from files only; the file goes as soon as it is read,
         # so a killed process (a Ray worker) leaves nothing behind in /tmp.
         with tempfile.NamedTemporaryFile("w", prefix="funnels_garment_", suffix=".obj", delete=False) as f:
@@ -268,7 +285,7 @@ class SimWorld:
         self.p.resetBasePositionAndOrientation(self.iron, pos, quat, physicsClientId=self.client)
 
     def board_top(self) -> float:
-        return self.config.board.height if self.board is not None else 0.0
+        return self.config.board.height if self.has_board else 0.0
 
     def close(self) -> None:
         try:
