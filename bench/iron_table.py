@@ -1,0 +1,95 @@
+"""trees/iron_shirt.yaml over unseen crumpled shirts: does each half get onto the board?
+
+For N hard shirt tasks of the test split (generated in the ironing scene from seeds
+0..N-1, one fresh process each: pybullet's process-wide state changes later results),
+it runs the shipped tree unchanged on the sim and reports per task the tree's status,
+the two funnels' IoU, and ``ironed.left`` / ``ironed.right``: the most of each of the
+cloth's own halves that lay flat on the board in any stroke (skills/iron.py). For scale,
+the task's canonical shirt laid exactly at the two targets scores about 0.9 each.
+
+    python bench/iron_table.py [--n 10] [--out runs/iron_table]
+
+Rows go to OUT/rows.jsonl as each task ends (Ctrl-C keeps them; a second run skips the
+tasks already there). Prints a table and one summary line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+TREE = ROOT / "trees" / "iron_shirt.yaml"
+BOTH_HALVES = 0.4  # a half "on the board" when at least this much of it lay flat there
+
+
+def one_task(seed: int) -> dict:
+    from funnels.behaviours import runner
+    from funnels.behaviours.loader import load_tree
+    from funnels.behaviours.tick_log import NullLog
+    from funnels.robots.sim.backend import SimBackend
+
+    backend = SimBackend(scene="ironing", split="test", seed=seed)
+    start = time.monotonic()
+    try:
+        result = runner.run(load_tree(TREE), backend, NullLog())
+    finally:
+        backend.close()
+    return dict(seed=seed, status=result.status, reason=result.reason, wall_s=round(time.monotonic() - start, 1),
+                sim_s=round(result.sim_time, 1), **{k: result.report.get(k) for k in
+                                                     ("ironed.left", "ironed.right", "funnel_left.iou", "funnel_right.iou")})
+
+
+def fmt(v) -> str:
+    return "-" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=10)
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "iron_table")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows_path = args.out / "rows.jsonl"
+    rows = [json.loads(line) for line in rows_path.read_text().splitlines()] if rows_path.exists() else []
+    done = {r["seed"] for r in rows}
+    ctx = mp.get_context("spawn")
+    try:
+        for seed in range(args.n):
+            if seed in done:
+                continue
+            with ctx.Pool(1) as pool:
+                row = pool.apply(one_task, (seed,))
+            rows.append(row)
+            with rows_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            print(f"task {seed}: {row['status']} left {fmt(row['ironed.left'])} right {fmt(row['ironed.right'])} "
+                  f"({row['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+    except KeyboardInterrupt:
+        print(f"interrupted; {len(rows)} rows kept in {rows_path}", file=sys.stderr)
+    rows = sorted((r for r in rows if r["seed"] < args.n), key=lambda r: r["seed"])
+    cols = ("seed", "status", "funnel_left.iou", "ironed.left", "funnel_right.iou", "ironed.right", "wall_s")
+    print(" | ".join(cols))
+    for r in rows:
+        print(" | ".join(fmt(r[c]) for c in cols))
+    if not rows:
+        print("no tasks ran")
+        return 1
+    ok = sum(r["status"] == "SUCCESS" for r in rows)
+    left = np.array([r["ironed.left"] or 0.0 for r in rows])
+    right = np.array([r["ironed.right"] or 0.0 for r in rows])
+    both = int(((left >= BOTH_HALVES) & (right >= BOTH_HALVES)).sum())
+    print(f"iron_shirt on {len(rows)} unseen hard shirts: {ok} trees succeeded, both halves >= {BOTH_HALVES:.0%} "
+          f"flat on the board on {both}; mean flat left {left.mean():.3f}, right {right.mean():.3f}; "
+          f"median wall {np.median([r['wall_s'] for r in rows]):.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
