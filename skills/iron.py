@@ -19,6 +19,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from funnels.behaviours.behaviour import SkillError
 from funnels.behaviours.registry import Output, register
 from funnels.robots.base import IronStroke, Observation
 from funnels.skills.motion import ActionSkill
@@ -27,19 +28,19 @@ HALVES = ("left", "right")
 
 
 class Board(BaseModel):
-    """The ironing board in the table frame (defaults: the sim's ironing scene)."""
+    """The ironing board in the table frame."""
 
     model_config = ConfigDict(extra="forbid")
-    center: tuple[float, float] = (0.0, 0.0)
-    size: tuple[float, float] = Field((0.3, 0.7), description="(along x, along y) in m; the stroke runs "
-                                                               "along the longer")
-    height: float = Field(0.0, description="its top above the table (m); the sim's is a mat flush with it")
+    center: tuple[float, float]
+    size: tuple[float, float] = Field(description="(along x, along y) in m; the stroke runs along the longer")
+    height: float = Field(0.0, description="its top above the table (m)")
 
 
 class IronParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     side: Literal["left", "right"] = Field(description="the side the funnel laid on the board (for the log)")
-    board: Board = Field(Board(), description="where the board is")
+    board: Board | None = Field(None, description="where the board is (none: the backend's own, as the sim's "
+                                                  "ironing scene has)")
     margin: float = Field(0.08, ge=0, description="stroke ends this far inside the board's ends (m)")
     result: str = Output("{ironed}", description="{left, right: the most of that half of the garment flat on "
                                                  "the board in any stroke so far} (sim)")
@@ -70,18 +71,31 @@ def flat_on_board(obs: Observation, board: Board, tolerance: float = 0.03) -> di
 class IronSide(ActionSkill):
     """Iron one side of a garment laid on the board: one stroke along the board and back."""
 
+    def which_board(self) -> Board:
+        """The tree's board, else the backend's (one source: the sim draws and masks it)."""
+        p: IronParams = self.params  # type: ignore[assignment]
+        if p.board is not None:
+            return p.board
+        own = getattr(self.backend, "ironing_board", lambda: None)()
+        if own is None:
+            raise SkillError(f"backend '{self.backend.name}' has no ironing board of its own: give iron_side a "
+                             "'board' (center, size, height in the table frame, m)")
+        center, size, height = own
+        return Board(center=center, size=size, height=height)
+
     def plan(self) -> IronStroke:
         p: IronParams = self.params  # type: ignore[assignment]
-        (cx, cy), (sx, sy) = p.board.center, p.board.size
+        self._board = board = self.which_board()
+        (cx, cy), (sx, sy) = board.center, board.size
         axis = np.array([1.0, 0.0]) if sx >= sy else np.array([0.0, 1.0])
         half = max(sx, sy) / 2 - p.margin
         self.before = self.backend.observe()
         ends = [np.array([cx, cy]) + sign * half * axis for sign in (-1, 1)]
-        return IronStroke(path=tuple((float(e[0]), float(e[1]), p.board.height) for e in ends))
+        return IronStroke(path=tuple((float(e[0]), float(e[1]), board.height) for e in ends))
 
     def on_done(self) -> None:
         p: IronParams = self.params  # type: ignore[assignment]
-        flat = flat_on_board(self.before, p.board)
+        flat = flat_on_board(self.before, self._board)
         path = self.refs["result"]
         best = dict(self._bb.get(path)) if self._bb.exists(path) else {}
         if flat is not None:

@@ -436,6 +436,9 @@ class _LaidOutShirt(NullBackend):
         gx, gy = np.meshgrid(np.linspace(-0.3, 0.3, 31), np.linspace(-0.25, 0.25, 26))
         self.canonical = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
 
+    def ironing_board(self):
+        return (0.0, 0.0), (0.3, 0.7), 0.0  # the sim's: 30 cm wide along y at the centre
+
     def observe(self):
         obs = super().observe()
         shift, turned_over = self.layouts[min(len(self.actions), len(self.layouts) - 1)]
@@ -450,6 +453,10 @@ class _LaidOutShirt(NullBackend):
 
 @pytest.mark.parametrize("layouts, expected", [
     ([(0.15, False), (-0.15, False)], {"left": 1.0, "right": 1.0}),
+    # The tree meant the left half first; the funnel laid the right one there: both count.
+    ([(-0.15, False), (0.15, False)], {"left": 1.0, "right": 1.0}),
+    # The best stroke is kept: the second put only part of the left half on the board.
+    ([(0.15, False), (0.3, False)], {"left": 1.0, "right": 0.0}),
     # Turned over for the second stroke (the funnel's reward takes the mirror as canonical):
     # the cloth's left half lies on the board again, and the result says so.
     ([(0.15, False), (-0.15, True)], {"left": 1.0, "right": 0.0}),
@@ -471,3 +478,13 @@ def test_ironing_reports_which_halves_of_the_garment_were_on_the_board(tmp_path:
     assert {k: round(v, 2) for k, v in result.report.items()} == {f"ironed.{k}": v for k, v in expected.items()}
     # One stroke along the board's length (y; 30 x 70 cm at the centre), 8 cm inside its ends.
     assert [np.round(a.path, 6).tolist() for a in backend.actions] == [[[0.0, -0.27, 0.0], [0.0, 0.27, 0.0]]] * 2
+
+
+def test_ironing_without_a_board_says_where_to_give_one(tmp_path: Path) -> None:
+    path = tree(tmp_path, """
+        name: t
+        root: {iron_side: {side: left}}
+    """)
+    result = runner.run(load_tree(path), NullBackend(), NullLog())
+    assert result.status == "FAILURE"
+    assert "has no ironing board of its own: give iron_side a 'board'" in result.reason

@@ -554,6 +554,7 @@ class _Log:
 
 def _ironing_stroke() -> dict:
     """The stroke of the ironing test, run in a fresh process (see below)."""
+    from funnels.perception.masks import cloth_mask
     from funnels.skills.measure import observed_mask
 
     b = SimBackend(image_size=64, scene="ironing")
@@ -565,11 +566,13 @@ def _ironing_stroke() -> dict:
         shape = obs.rgb.shape
         seen, true = observed_mask(obs), obs.truth["mask"]
         mask_iou = float((seen & true).sum() / (seen | true).sum())  # the board is not cloth
+        blind = cloth_mask(obs.rgb, table_color=obs.truth["table_rgb"])  # board colour not left out
+        blind_iou = float((blind & true).sum() / (blind | true).sum())
         top = b.world.board_top()
         m = b.start(IronStroke(path=((0.0, -0.15, top), (0.0, 0.15, top))))
         status = run(m)
         moved = np.abs(log.arm_states[len(log.arm_states) // 2]["right"] - log.arm_states[0]["right"]).max()
-        return dict(shape=shape, mask_iou=mask_iou, status=status.name, reason=m.reason, ticks=m.ticks, meshes=len(log.meshes),
+        return dict(shape=shape, mask_iou=mask_iou, blind_iou=blind_iou, status=status.name, reason=m.reason, ticks=m.ticks, meshes=len(log.meshes),
                     last=log.meshes[-1][0], moved=float(moved), finite=bool(np.all(np.isfinite(b.world.vertices()))))
     finally:
         b.close()
@@ -584,7 +587,7 @@ def test_ironing_stroke_and_per_tick_logging() -> None:
     with multiprocessing.get_context("spawn").Pool(1) as pool:
         r = pool.apply(_ironing_stroke)
     assert r["shape"] == (64, 64, 3)
-    assert r["mask_iou"] > 0.9
+    assert r["mask_iou"] > 0.9 and r["blind_iou"] < r["mask_iou"] - 0.1, (r["mask_iou"], r["blind_iou"])
     assert r["status"] == "SUCCESS", r["reason"]
     assert r["meshes"] >= r["ticks"] and r["last"] == "world/cloth"
     assert r["moved"] > 0.05  # the iron arm's joints were logged as it moved

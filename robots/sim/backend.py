@@ -194,6 +194,13 @@ class SimBackend:
             else:
                 hook()
 
+    def ironing_board(self) -> tuple[tuple[float, float], tuple[float, float], float] | None:
+        """(centre xy, size xy, height) of the scene's ironing board, or None without one."""
+        if not self.world.has_board:
+            return None
+        b = self.world.config.board
+        return tuple(b.center), tuple(b.size), float(b.height)
+
     def observe(self, image_size: int | None = None, camera: CameraModel | None = None) -> Observation:
         """Top-down RGB-D (``image_size`` px, default the backend's; or through another
         top-down ``camera``, as the UR5 backend's simulated cell does) plus privileged truth."""

@@ -19,8 +19,8 @@ The UR5 arms are kinematic: their joint trajectories come from
 :mod:`funnels.robots.kinematics` and drive only the grippers (one tiny body per arm,
 no collision shape, teleported each step, with soft-body anchors to the vertices within
 2 cm of the grasp point). The arms' links are not in the physics world, so they never
-push the cloth; they are reported for logging. The iron is a kinematic box that does
-collide with the cloth, teleported with the iron-holding arm's EE.
+push the cloth; they are reported for logging. The iron is a pose without a collision
+shape either, teleported with the iron-holding arm's EE (``load`` says why).
 """
 
 from __future__ import annotations
@@ -45,7 +45,10 @@ class Material:
     damping_stiffness: float = 0.2
     bending_stiffness: float = 0.05
     friction: float = 0.8
-    ironing_friction: float = 0.5  # at 0.8 the iron's stroke blew the cloth up (measured)
+    # In the ironing scene. 0.8 blew the cloth up under the old pressing iron, and with the
+    # iron passing over, iron_shirt.yaml's default run at 0.8 still failed mid-stroke with
+    # cloth through the table; at 0.5 it runs (session 17, one task each).
+    ironing_friction: float = 0.5
     repulsion_stiffness: float = 0.5
     self_collision: bool = True
 
@@ -78,7 +81,7 @@ class WorldConfig:
         table_half: table half-extents (x, y) in metres, centred at the origin.
         material: cloth parameters.
         board: the ironing board used by scenes that ask for one.
-        iron_size: the iron's box (x, y, z) in metres.
+        iron_size: the iron's size (x, y, z) in metres: where its pose sits over the sole.
         iron_clearance: the lowest the iron's sole goes above the board (m): over the
             layers of a flat shirt (it does not touch the cloth, see ``load``).
         drop_height: height of the canonical mesh's back layer at load.
