@@ -50,6 +50,11 @@ def fmt(v) -> str:
     return "-" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
 
 
+def number(v) -> float:
+    """A report value as a number: a tree that stopped early leaves its keys 'unset'."""
+    return float(v) if isinstance(v, (int, float)) else 0.0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=10)
@@ -64,12 +69,15 @@ def main() -> int:
         for seed in range(args.n):
             if seed in done:
                 continue
-            with ctx.Pool(1) as pool:
-                row = pool.apply(one_task, (seed,))
+            try:
+                with ctx.Pool(1) as pool:
+                    row = pool.apply(one_task, (seed,))
+            except Exception as exc:  # noqa: BLE001 - one task's crash is a row, not the end of the run
+                row = dict(seed=seed, status="ERROR", reason=f"{type(exc).__name__}: {exc}", wall_s=0.0, sim_s=0.0)
             rows.append(row)
             with rows_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
-            print(f"task {seed}: {row['status']} left {fmt(row['ironed.left'])} right {fmt(row['ironed.right'])} "
+            print(f"task {seed}: {row['status']} left {fmt(row.get('ironed.left'))} right {fmt(row.get('ironed.right'))} "
                   f"({row['wall_s']:.0f} s)", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         print(f"interrupted; {len(rows)} rows kept in {rows_path}", file=sys.stderr)
@@ -77,17 +85,17 @@ def main() -> int:
     cols = ("seed", "status", "funnel_left.iou", "ironed.left", "funnel_right.iou", "ironed.right", "wall_s")
     print(" | ".join(cols))
     for r in rows:
-        print(" | ".join(fmt(r[c]) for c in cols))
+        print(" | ".join(fmt(r.get(c)) for c in cols))
     if not rows:
         print("no tasks ran")
         return 1
     ok = sum(r["status"] == "SUCCESS" for r in rows)
-    left = np.array([r["ironed.left"] or 0.0 for r in rows])
-    right = np.array([r["ironed.right"] or 0.0 for r in rows])
+    left = np.array([number(r.get("ironed.left")) for r in rows])
+    right = np.array([number(r.get("ironed.right")) for r in rows])
     both = int(((left >= BOTH_HALVES) & (right >= BOTH_HALVES)).sum())
     print(f"iron_shirt on {len(rows)} unseen hard shirts: {ok} trees succeeded, both halves >= {BOTH_HALVES:.0%} "
           f"flat on the board on {both}; mean flat left {left.mean():.3f}, right {right.mean():.3f}; "
-          f"median wall {np.median([r['wall_s'] for r in rows]):.0f} s")
+          f"median wall {np.median([r['wall_s'] for r in rows]):.0f} s (unset counts as 0)")
     return 0
 
 
