@@ -74,6 +74,8 @@ def main() -> int:
                     row = pool.apply(one_task, (seed,))
             except Exception as exc:  # noqa: BLE001 - one task's crash is a row, not the end of the run
                 row = dict(seed=seed, status="ERROR", reason=f"{type(exc).__name__}: {exc}", wall_s=0.0, sim_s=0.0)
+            if row["status"] == "INTERRUPTED":  # Ctrl-C reached the task first: not a result
+                raise KeyboardInterrupt
             rows.append(row)
             with rows_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
