@@ -209,10 +209,7 @@ class SimBackend:
         cam = camera or make_camera(self.camera_config, n)
         v = self.world.vertices()
         g = self.garment
-        board = None
-        if self.world.has_board:
-            b = self.world.config.board
-            board = (b.center, b.size, b.height)
+        board = self.ironing_board()
         rgb, depth, mask = render(cam, v, g.triangles, g.face_layer, board)
         goal = self.task.goal_vertices()
         if camera is not None:
