@@ -4,6 +4,13 @@ import os
 
 import pytest
 
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # Two test workers on two cores: one math thread each, or torch and OpenCV in both
+    # oversubscribe the cores (a 9 s training test took 73 s beside a simulation, measured).
+    # Set before any test module imports torch; spawned helper processes inherit it.
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
 
 @pytest.fixture(autouse=True, scope="session")
 def _own_cache_dir(tmp_path_factory):
