@@ -329,6 +329,29 @@ def test_blow_up_is_detected_and_the_last_good_state_restored(backend: SimBacken
     assert not backend.world.holding()
 
 
+def test_cloth_off_the_table_puts_it_back_where_the_action_found_it(small_backend) -> None:
+    """Cloth sliding off the table fails the action and undoes it whole: restoring the last
+    good state left it at the edge, and every later action failed at its first step."""
+    backend, task = small_backend
+    backend.reset(task)
+    before = backend.observe().truth["vertices"]
+    m = backend.start(short_fold(backend))
+    m.poll()  # on its way to the grasp, nothing held
+    # It slides over the edge: the states the monitor keeps already hang past it ...
+    start = backend.world.vertices()
+    edge = backend.world.config.table_half[0] + backend.fault_limits.off_table
+    hanging = start + (edge + 0.01 - start[:, 0].max(), 0.0, 0.0)
+    backend.monitor.last_good, backend.monitor._newer_good = hanging, hanging.copy()
+    backend.world.set_vertices(start + (2.0, 0.0, 0.0))  # ... and then it is gone
+    backend.monitor.settled = False
+    assert run(m) is MotionStatus.FAILURE
+    assert "left the table" in m.reason and "put back where the action found it" in m.reason, m.reason
+    np.testing.assert_allclose(backend.world.vertices(), before, atol=1e-5)
+    assert not backend.world.holding()
+    again = backend.start(short_fold(backend))
+    assert run(again) is MotionStatus.SUCCESS, again.reason  # the next action is not doomed
+
+
 def test_blow_up_after_the_release_is_undone_and_the_motion_goes_on(small_backend) -> None:
     """Folds blow up in their retreat (the stacked layers, not the action): once nothing is
     held, the last good state comes back and the motion ends as it would have."""
@@ -623,7 +646,8 @@ def _fling_coverages() -> tuple[list[float], list[float]]:
                 if ok and isinstance(action, Fling):
                     break
                 # A refusal or a detected fault (state restored) is retried, as the skill does.
-                assert ok or "infeasible" in m.reason or "restored the last good state" in m.reason, m.reason
+                assert ok or "infeasible" in m.reason or "restored the last good state" in m.reason \
+                    or "put back where the action found it" in m.reason, m.reason
                 refused = [] if ok else refused + [action]
                 obs = b.observe()
             else:

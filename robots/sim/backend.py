@@ -414,6 +414,10 @@ class SimBackend:
         (still moving as far as the monitor knows, so the next steps let it settle)."""
         self._reload(self.monitor.last_good, settled=False)
 
+    def restore_state(self, positions: np.ndarray) -> None:
+        """The cloth at ``positions`` (a state it was in before), in a rebuilt world."""
+        self._reload(positions, settled=False)
+
     def _reload(self, positions: np.ndarray, settled: bool) -> None:
         self.world.load(self.garment, positions, self.task.scene if self.task else "table")
         self.monitor.reset(self.world.vertices(), settled=settled)

@@ -193,7 +193,8 @@ class SimMotion:
         self._placed: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # arm -> (vertex ids, release point xy)
         self.place_error: dict[str, float] = {}  # arm -> how far (m) its vertices rest from where it let go
         self._yaw = _stroke_yaw(plan)
-        backend.monitor.begin_motion(backend.world.vertices())
+        self.start_positions = backend.world.vertices()  # where a refused action leaves the cloth
+        backend.monitor.begin_motion(self.start_positions)
 
     # ------------------------------------------------------------------ protocol
     def poll(self) -> MotionStatus:
@@ -259,6 +260,13 @@ class SimMotion:
                     and len(self.recovered) < b.fault_limits.recoveries_after_release):
                 self.recovered.append(f"{fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)})")
                 b.restore_last_good()
+            elif fault and not fault.blew_up:
+                # Cloth sliding off the table: the last good state is already at the edge
+                # and every later action failed at its first step (fold_pants, 3 refusals,
+                # measured), so the refused action is undone whole.
+                self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
+                           "the cloth put back where the action found it", restore=True, to=self.start_positions)
+                return True
             elif fault:
                 self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
                            "restored the last good state", restore=True)
@@ -305,11 +313,14 @@ class SimMotion:
             self.status = MotionStatus.SUCCESS
         self.b._motion_ended(self)
 
-    def _fail(self, reason: str, restore: bool) -> None:
+    def _fail(self, reason: str, restore: bool, to: np.ndarray | None = None) -> None:
+        """End the motion; ``restore``: the cloth goes back to ``to`` (else the last good state)."""
         self.b.world.release_all()
         self.status = MotionStatus.FAILURE
         self.reason = reason
-        if restore:
+        if restore and to is not None:
+            self.b.restore_state(to)
+        elif restore:
             self.b.restore_last_good()
         self.b._motion_ended(self)
 

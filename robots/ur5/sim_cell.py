@@ -86,12 +86,13 @@ class _CellMotion:
         self.recovered: list[str] = []
         self._settle = 0.0
         self._grasps_before = cell.grasps
+        self.start_positions = cell.sim.world.vertices()  # where a refused action leaves the cloth
 
     def poll(self) -> MotionStatus:
         if self.status is not MotionStatus.RUNNING:
             return self.status
         cell = self.cell
-        fault = cell.step_cell(cell.tick_time, self.substeps)
+        fault = cell.step_cell(cell.tick_time, self.substeps, start=self.start_positions)
         if (fault and fault.blew_up and self._released()
                 and len(self.recovered) < cell.sim.fault_limits.recoveries_after_release):
             # As the sim backend's motions: a blow-up once the cloth is let go is the stacked
@@ -100,7 +101,8 @@ class _CellMotion:
         elif fault:
             self.inner.cancel()
             cell.stop_all()
-            return self._end(MotionStatus.FAILURE, f"{fault}; restored the last good state")
+            undone = "restored the last good state" if fault.blew_up else "the cloth put back where the action found it"
+            return self._end(MotionStatus.FAILURE, f"{fault}; {undone}")
         status = self.inner.poll()
         if status is MotionStatus.RUNNING:
             return status
@@ -185,10 +187,12 @@ class SimulatedCellBackend(UR5Backend):
         if self._active is None:
             self.step_cell(dt)
 
-    def step_cell(self, dt: float, substeps: int = 1) -> ClothFault | None:
+    def step_cell(self, dt: float, substeps: int = 1, start: np.ndarray | None = None) -> ClothFault | None:
         """Advance the cell by ``dt``: controllers integrate, the grippers follow their TCPs,
         physics steps (``substeps`` per time step, as the sim backend's motion would).
-        Returns the cloth fault that ended it (state restored), or None."""
+        Returns the cloth fault that ended it (state restored: the last good one after a
+        blow-up, ``start``, the motion's first, after cloth off the table, as the sim
+        backend's motions do), or None."""
         sim, world = self.sim, self.sim.world
         ts = world.config.time_step
         for _ in range(max(1, int(round(dt / ts)))):
@@ -211,7 +215,10 @@ class SimulatedCellBackend(UR5Backend):
                 fault = sim.monitor.after_step(world.vertices())
                 if fault:
                     world.release_all()
-                    sim.restore_last_good()
+                    if fault.blew_up or start is None:
+                        sim.restore_last_good()
+                    else:
+                        sim.restore_state(start)
                     return fault
         if self.log is not None and sim.garment is not None and hasattr(self.log, "mesh3d"):
             self.log.mesh3d("world/cloth", world.vertices(), sim.garment.triangles,
