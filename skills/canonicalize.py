@@ -52,7 +52,8 @@ class CanonicalizeParams(BaseModel):
     primitives: Literal["both", "fling", "pick_place"] = Field("both", description="primitives the policy may use")
     max_refusals: int = Field(3, ge=1, description="refused actions in a row before FAILURE")
     fling_on_retry: bool = Field(True, description="when re-run after a failure (retry), start with a fling, "
-                                 "even if the garment already meets 'until'")
+                                 "even if the garment already meets 'until' (once: after a refused "
+                                 "fling the policy may choose any primitive)")
     refling_after: int | None = Field(1, ge=1, description="steps without a better IoU after which the next "
                                       "action is a fling (corrections that stall or undo a fling's work); null: never")
     metrics: str = Output("{funnel}", description="written each step: iou, coverage, r_* (sim), steps")
@@ -163,7 +164,9 @@ class CanonicalizeAlign(FunnelsBehaviour):
         or undo what a fling laid out, and a fresh fling from a spread garment recovers)."""
         if "fling" not in self.primitives:
             return False
-        if self.fresh_fling and self.steps == 0:
+        if self.fresh_fling and self.steps == 0 and not self.refused:
+            # Once: after a refused fling the policy may recentre first (flings only, every
+            # retry whose flings were out of reach ended on three refusals).
             return True
         after = self.params.refling_after  # type: ignore[attr-defined]
         if after is None or self.steps - self.progress_step < after:

@@ -117,6 +117,66 @@ def test_a_retry_after_a_later_failure_flings_even_when_converged(tmp_path: Path
         assert result.status == "FAILURE" and started == []
 
 
+class _FlingsOutOfReach(NullBackend):
+    """Refuses every fling (the garment lies beyond the arms' fling reach); other actions run."""
+
+    def observe(self):
+        obs = super().observe()
+        gx, gy = np.meshgrid(np.linspace(-0.3, 0.3, 7), np.linspace(-0.25, 0.25, 6))
+        ids = np.arange(gx.size).reshape(gx.shape)
+        a, b, c, d = ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel(), ids[1:, :-1].ravel(), ids[1:, 1:].ravel()
+        obs.truth = {"goal_vertices": np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)], "goal_pose": (0.0, 0.0, 0.0),
+                     "triangles": np.r_[np.c_[a, b, c], np.c_[b, d, c]]}
+        return obs
+
+    def start(self, action):
+        from funnels.robots.base import DoneMotion, MotionStatus
+
+        if isinstance(action, Fling):
+            self.actions.append(action)
+            return DoneMotion(MotionStatus.FAILURE, "Fling: out of reach")
+        return super().start(action)
+
+
+class RecordingPolicy:
+    """Flings when only flings are allowed, else drags; remembers what each call allowed."""
+
+    name = "recording"
+    last_info: dict = {}
+    allowed: list = []
+
+    def act(self, obs, target, *, primitives=("fling", "pick_place"), **_):
+        RecordingPolicy.allowed.append(tuple(primitives))
+        if "pick_place" not in primitives:
+            return Fling(left=(-0.1, 0.2, 0.0), right=(0.1, 0.2, 0.0))
+        return PickPlace(pick=(0.0, 0.0, 0.0), place=(0.0, 0.1, 0.0))
+
+
+def test_a_retry_whose_fresh_fling_is_refused_may_recentre(tmp_path: Path, monkeypatch) -> None:
+    """The retry's fresh fling is forced once; after a refusal the policy gets every
+    primitive again (an out-of-reach fling is followed by a recentring drag), instead of
+    three refused flings ending the retry."""
+    from funnels.skills.policies import _POLICIES
+
+    monkeypatch.setitem(_POLICIES, "recording", f"{__name__}:RecordingPolicy")
+    monkeypatch.setattr(RecordingPolicy, "allowed", [])
+    path = tree(tmp_path, """
+        name: refunnel
+        root:
+          retry:
+            attempts: 2
+            child:
+              sequence:
+                - canonicalize_align: {until: {iou: 0.0}, max_steps: 3, policy: recording, metrics: "{funnel}"}
+                - condition: {name: acted, expr: "funnel.steps >= 1"}
+    """)
+    backend = _FlingsOutOfReach()
+    result = runner.run(load_tree(path), backend, NullLog())
+    assert result.status == "SUCCESS", result.reason
+    assert RecordingPolicy.allowed == [("fling",), ("fling", "pick_place")]
+    assert [type(a).__name__ for a in backend.actions] == ["Fling", "PickPlace"]
+
+
 def test_without_a_goal_the_skill_fails_with_the_reason(tmp_path: Path) -> None:
     path = tree(tmp_path, """
         name: t
