@@ -102,7 +102,6 @@ class ExpertPolicy:
         self.candidate_separations = (min_grasp_separation, *wider_grasps)
         self.max_correction_checks = max_correction_checks
         self.last_info: dict[str, Any] = {}
-        self._passed_over = False
 
     def act(self, obs: Observation, target: Pose2D, *, primitives: Sequence[str] = ("fling", "pick_place"),
             refused: Sequence[Action] = (), feasible: Callable[[Action], str | None] | None = None) -> Action:
@@ -129,14 +128,14 @@ class ExpertPolicy:
         if not use_fling:
             # With flings allowed, a correction the dry run never passed is not offered: three
             # refusals in a row end the funnel, a fling does not.
-            action = self.correction(verts, goal, canonical, obs, visible, refused, feasible,
-                                     offer_unchecked="fling" not in primitives)
+            action, passed_over = self.correction(verts, goal, canonical, obs, visible, refused, feasible,
+                                                  offer_unchecked="fling" not in primitives)
             if action is not None:
                 self.last_info = {"primitive": "pick_place", "iou": mask_iou}
                 return action
             if "fling" not in primitives:
                 raise ValueError("no correction left above min_correction and flinging is not allowed")
-            if self._passed_over:
+            if passed_over:
                 why = "no feasible correction"
         if refused and isinstance(refused[-1], Fling) and "pick_place" in primitives and len(refused) == 1:
             # The fling was out of reach: drag the garment towards the target first.
@@ -231,26 +230,28 @@ class ExpertPolicy:
     def correction(self, verts: np.ndarray, goal: np.ndarray, canonical: np.ndarray, obs: Observation,
                    visible: np.ndarray, refused: Sequence[Action],
                    feasible: Callable[[Action], str | None] | None = None,
-                   offer_unchecked: bool = True) -> Action | None:
+                   offer_unchecked: bool = True) -> tuple[Action | None, bool]:
         """Shape first, then pose: a pick&place that moves the worst-placed visible vertex to
         where the best-aligned goal has it (fixing a sleeve does not drag the garment
         towards the target, which a single grasp cannot do without deforming it); once the
         shape is right, a two-arm drag that slides the whole garment onto the target.
         With ``feasible``, candidates the arms cannot do are passed over (a few checks at most);
         once the checks are spent, the next candidate is offered unchecked (the backend says
-        why if it must) or, without ``offer_unchecked``, there is no correction (None)."""
+        why if it must) or, without ``offer_unchecked``, there is no correction (None).
+        Returns the correction (or None) and whether the dry run (or its budget) ruled out
+        a candidate."""
         checks = [self.max_correction_checks]
-        self._passed_over = False  # did the dry run (or its budget) rule out a candidate?
+        passed_over = [False]
 
         def ok(action: Action | None) -> bool:
             if action is None or feasible is None:
                 return action is not None
             if checks[0] <= 0:
-                self._passed_over = not offer_unchecked
+                passed_over[0] = not offer_unchecked
                 return offer_unchecked
             checks[0] -= 1
             passed = feasible(action) is None
-            self._passed_over |= not passed
+            passed_over[0] |= not passed
             return passed
 
         drags: list[DualPickPlace | None] = []
@@ -278,7 +279,7 @@ class ExpertPolicy:
                                                  or any(isinstance(a, PickPlace) for a in refused)):
             action = drag()
             if action is not None:
-                return action
+                return action, passed_over[0]
         for i in np.argsort(-shape)[:20]:
             if shape[i] < self.min_correction:
                 break
@@ -287,10 +288,9 @@ class ExpertPolicy:
                 continue
             action = PickPlace(pick=pick, place=(float(aligned[i, 0]), float(aligned[i, 1]), 0.0), lift=self.lift)
             if ok(action):
-                return action
-        if pose >= self.min_pose_correction:
-            return drag()
-        return None
+                return action, passed_over[0]
+        action = drag() if pose >= self.min_pose_correction else None
+        return action, passed_over[0]
 
     def rigid_drag(self, verts: np.ndarray, goal: np.ndarray, canonical: np.ndarray, obs: Observation,
                    visible: np.ndarray, refused: Sequence[Action], extra: int = 0) -> DualPickPlace | None:
