@@ -109,6 +109,8 @@ class CanonicalizeAlign(FunnelsBehaviour):
             else:
                 self.refused.clear()
                 self.steps += 1
+                if isinstance(self.action, Fling):
+                    self.fresh_fling = False  # the retry's fling has changed the garment
         return self.step()
 
     def step(self) -> Status:
@@ -116,7 +118,7 @@ class CanonicalizeAlign(FunnelsBehaviour):
         metrics = self.measure(obs)
         # A retry after a later node failed (keypoints not found on a converged garment)
         # must change the garment: its fresh fling comes before the convergence test.
-        if self.converged(metrics) and not (self.fresh_fling and self.steps == 0):
+        if self.converged(metrics) and not self.fresh_fling:
             self.feedback_message = f"converged after {self.steps} steps (IoU {metrics['iou']:.3f})"
             return Status.SUCCESS
         if self.steps >= self.max_steps:
@@ -164,9 +166,9 @@ class CanonicalizeAlign(FunnelsBehaviour):
         or undo what a fling laid out, and a fresh fling from a spread garment recovers)."""
         if "fling" not in self.primitives:
             return False
-        if self.fresh_fling and self.steps == 0 and not self.refused:
-            # Once: after a refused fling the policy may recentre first (flings only, every
-            # retry whose flings were out of reach ended on three refusals).
+        if self.fresh_fling and not (self.refused and isinstance(self.refused[-1], Fling)):
+            # Until one runs; after a refused fling the policy may recentre first (with
+            # flings only, every retry whose flings were out of reach ended on three refusals).
             return True
         after = self.params.refling_after  # type: ignore[attr-defined]
         if after is None or self.steps - self.progress_step < after:

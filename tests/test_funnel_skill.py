@@ -118,7 +118,8 @@ def test_a_retry_after_a_later_failure_flings_even_when_converged(tmp_path: Path
 
 
 class _FlingsOutOfReach(NullBackend):
-    """Refuses every fling (the garment lies beyond the arms' fling reach); other actions run."""
+    """Refuses flings until a drag has brought the garment closer (it lies beyond the
+    arms' fling reach); other actions run."""
 
     def observe(self):
         obs = super().observe()
@@ -132,7 +133,7 @@ class _FlingsOutOfReach(NullBackend):
     def start(self, action):
         from funnels.robots.base import DoneMotion, MotionStatus
 
-        if isinstance(action, Fling):
+        if isinstance(action, Fling) and not any(isinstance(a, PickPlace) for a in self.actions):
             self.actions.append(action)
             return DoneMotion(MotionStatus.FAILURE, "Fling: out of reach")
         return super().start(action)
@@ -153,9 +154,9 @@ class RecordingPolicy:
 
 
 def test_a_retry_whose_fresh_fling_is_refused_may_recentre(tmp_path: Path, monkeypatch) -> None:
-    """The retry's fresh fling is forced once; after a refusal the policy gets every
-    primitive again (an out-of-reach fling is followed by a recentring drag), instead of
-    three refused flings ending the retry."""
+    """After the retry's fresh fling is refused, the policy gets every primitive again (an
+    out-of-reach fling is followed by a recentring drag) instead of three refused flings
+    ending the retry; the fling still comes before the retry may stop."""
     from funnels.skills.policies import _POLICIES
 
     monkeypatch.setitem(_POLICIES, "recording", f"{__name__}:RecordingPolicy")
@@ -173,8 +174,8 @@ def test_a_retry_whose_fresh_fling_is_refused_may_recentre(tmp_path: Path, monke
     backend = _FlingsOutOfReach()
     result = runner.run(load_tree(path), backend, NullLog())
     assert result.status == "SUCCESS", result.reason
-    assert RecordingPolicy.allowed == [("fling",), ("fling", "pick_place")]
-    assert [type(a).__name__ for a in backend.actions] == ["Fling", "PickPlace"]
+    assert RecordingPolicy.allowed == [("fling",), ("fling", "pick_place"), ("fling",)]
+    assert [type(a).__name__ for a in backend.actions] == ["Fling", "PickPlace", "Fling"]
 
 
 def test_without_a_goal_the_skill_fails_with_the_reason(tmp_path: Path) -> None:

@@ -347,6 +347,7 @@ def test_cloth_off_the_table_puts_it_back_where_the_action_found_it(small_backen
     assert run(m) is MotionStatus.FAILURE
     assert "left the table" in m.reason and "put back where the action found it" in m.reason, m.reason
     np.testing.assert_allclose(backend.world.vertices(), before, atol=1e-5)
+    np.testing.assert_allclose(backend.monitor.last_good, before, atol=1e-5)  # the monitor starts over there
     assert not backend.world.holding()
     again = backend.start(short_fold(backend))
     assert run(again) is MotionStatus.SUCCESS, again.reason  # the next action is not doomed

@@ -59,18 +59,33 @@ def test_pick_place_through_the_ur5_backend_moves_the_simulated_cloth(tmp_path: 
         moved = cell.observe().truth["vertices"][i]
         assert np.linalg.norm(moved[:2] - np.array(place[:2])) < 0.03
         assert cell.drivers["left"].commands or cell.drivers["right"].commands  # it went through the drivers
-        # Cloth that leaves the table undoes the action whole, as in the sim backend (the
-        # states the monitor kept while it slid hang past the edge already).
-        m = cell.start(PickPlace(pick=tuple(float(c) for c in moved), place=place, lift=0.1))
+    finally:
+        cell.close()
+        sim.close()
+
+
+def test_cloth_off_the_table_in_the_cell_puts_it_back_where_the_action_found_it(tmp_path: Path) -> None:
+    """As on the sim backend: the states the monitor kept while the cloth slid hang past
+    the edge already, so the action is undone whole."""
+    sim = SimBackend(kind="canonical", seed=1, vertex_budget=240)
+    cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
+    try:
+        cell.reset()
+        pick = cell.observe().truth["vertices"][sim.garment.keypoints["left_sleeve"]]
+        m = cell.start(PickPlace(pick=tuple(float(c) for c in pick),
+                                 place=(float(pick[0]) - 0.1, float(pick[1]) + 0.1, 0.0), lift=0.1))
+        assert m.status is MotionStatus.RUNNING, m.reason
         start = sim.world.vertices()
         hanging = start + (sim.world.config.table_half[0] + sim.fault_limits.off_table + 0.01
                            - start[:, 0].max(), 0.0, 0.0)
         sim.monitor.last_good, sim.monitor._newer_good = hanging, hanging.copy()
-        sim.world.set_vertices(start + (2.0, 0.0, 0.0))
+        sim.world.set_vertices(start + (2.0, 0.0, 0.0))  # slid off
         sim.monitor.settled = False
         assert run(m) is MotionStatus.FAILURE
         assert "left the table" in m.reason and "put back where the action found it" in m.reason, m.reason
         np.testing.assert_allclose(sim.world.vertices(), start, atol=1e-5)
+        np.testing.assert_allclose(sim.monitor.last_good, start, atol=1e-5)
+        assert not sim.world.holding()
     finally:
         cell.close()
         sim.close()

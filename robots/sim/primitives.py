@@ -54,7 +54,8 @@ class FaultLimits:
             retreat, measured): the last good state is restored and the motion goes on,
             this many times at most; before the release a blow-up fails the motion. Cloth
             that leaves the table always fails it (a fold that dragged the shirt off the
-            table, restored to a state already sliding off, was measured as a fold).
+            table, restored to a state already sliding off, was measured as a fold), and
+            goes back to where the motion started.
     """
 
     max_speed: float = 15.0

@@ -79,14 +79,15 @@ class SimCellCamera:
 class _CellMotion:
     """A UR5 motion whose every poll first advances the simulated cell by one tick."""
 
-    def __init__(self, cell: "SimulatedCellBackend", inner: Any, substeps: int = 1) -> None:
+    def __init__(self, cell: "SimulatedCellBackend", inner: Any, start_positions: np.ndarray,
+                 substeps: int = 1) -> None:
         self.cell, self.inner, self.substeps = cell, inner, substeps
         self.status = MotionStatus.RUNNING
         self.reason = ""
         self.recovered: list[str] = []
         self._settle = 0.0
         self._grasps_before = cell.grasps
-        self.start_positions = cell.sim.world.vertices()  # where a refused action leaves the cloth
+        self.start_positions = start_positions  # where a refused action leaves the cloth
 
     def poll(self) -> MotionStatus:
         if self.status is not MotionStatus.RUNNING:
@@ -232,8 +233,9 @@ class SimulatedCellBackend(UR5Backend):
             return motion  # refused before anything moved
         if self.sim.rest_before_pick_place and isinstance(action, (PickPlace, DualPickPlace)):
             self.sim.bring_to_rest()  # as the sim backend does (its docstring says why)
-        self.sim.monitor.begin_motion(self.sim.world.vertices())
-        wrapped = _CellMotion(self, motion, self.sim.substeps_for(action))
+        start = self.sim.world.vertices()
+        self.sim.monitor.begin_motion(start)
+        wrapped = _CellMotion(self, motion, start, self.sim.substeps_for(action))
         self._active = wrapped
         return wrapped
 

@@ -734,7 +734,7 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
         ok, reason = run_motion(backend, choice.action)
         if not ok:
             # A refused action moved nothing; a fault mid-motion restored the last good
-            # state, which may differ from the one before: measure again either way.
+            # state (or, off the table, the action's start): measure again either way.
             obs = backend.observe()
             before = state_rewards(obs, target, alpha=alpha, tau=tau)
             stats.refusals += 1
