@@ -52,8 +52,8 @@ class CanonicalizeParams(BaseModel):
     primitives: Literal["both", "fling", "pick_place"] = Field("both", description="primitives the policy may use")
     max_refusals: int = Field(3, ge=1, description="refused actions in a row before FAILURE")
     fling_on_retry: bool = Field(True, description="when re-run after a failure (retry), start with a fling, "
-                                 "even if the garment already meets 'until' (once: after a refused "
-                                 "fling the policy may choose any primitive)")
+                                 "even if the garment already meets 'until' (after a refused fling "
+                                 "the policy may act otherwise first, e.g. drag the garment closer)")
     refling_after: int | None = Field(1, ge=1, description="steps without a better IoU after which the next "
                                       "action is a fling (corrections that stall or undo a fling's work); null: never")
     metrics: str = Output("{funnel}", description="written each step: iou, coverage, r_* (sim), steps")
