@@ -52,7 +52,8 @@ class CanonicalizeParams(BaseModel):
     primitives: Literal["both", "fling", "pick_place"] = Field("both", description="primitives the policy may use")
     max_refusals: int = Field(3, ge=1, description="refused actions in a row before FAILURE")
     fling_on_retry: bool = Field(True, description="when re-run after a failure (retry), start with a fling, "
-                                 "even if the garment already meets 'until'")
+                                 "even if the garment already meets 'until' (after a refused fling "
+                                 "the policy may act otherwise first, e.g. drag the garment closer)")
     refling_after: int | None = Field(1, ge=1, description="steps without a better IoU after which the next "
                                       "action is a fling (corrections that stall or undo a fling's work); null: never")
     metrics: str = Output("{funnel}", description="written each step: iou, coverage, r_* (sim), steps")
@@ -108,6 +109,8 @@ class CanonicalizeAlign(FunnelsBehaviour):
             else:
                 self.refused.clear()
                 self.steps += 1
+                if isinstance(self.action, Fling):
+                    self.fresh_fling = False  # the retry's fling has changed the garment
         return self.step()
 
     def step(self) -> Status:
@@ -115,7 +118,7 @@ class CanonicalizeAlign(FunnelsBehaviour):
         metrics = self.measure(obs)
         # A retry after a later node failed (keypoints not found on a converged garment)
         # must change the garment: its fresh fling comes before the convergence test.
-        if self.converged(metrics) and not (self.fresh_fling and self.steps == 0):
+        if self.converged(metrics) and not self.fresh_fling:
             self.feedback_message = f"converged after {self.steps} steps (IoU {metrics['iou']:.3f})"
             return Status.SUCCESS
         if self.steps >= self.max_steps:
@@ -163,7 +166,9 @@ class CanonicalizeAlign(FunnelsBehaviour):
         or undo what a fling laid out, and a fresh fling from a spread garment recovers)."""
         if "fling" not in self.primitives:
             return False
-        if self.fresh_fling and self.steps == 0:
+        if self.fresh_fling and not (self.refused and isinstance(self.refused[-1], Fling)):
+            # Until one runs; after a refused fling the policy may recentre first (with
+            # flings only, every retry whose flings were out of reach ended on three refusals).
             return True
         after = self.params.refling_after  # type: ignore[attr-defined]
         if after is None or self.steps - self.progress_step < after:
