@@ -55,6 +55,18 @@ def small_backend():
     b.close()
 
 
+def slide_off_the_table(sim: SimBackend) -> np.ndarray:
+    """Mid-motion, the cloth slides off the table: the states the monitor kept already hang
+    past the edge, and now it is gone. Returns where it was."""
+    start = sim.world.vertices()
+    edge = sim.world.config.table_half[0] + sim.fault_limits.off_table
+    hanging = start + (edge + 0.01 - start[:, 0].max(), 0.0, 0.0)
+    sim.monitor.last_good, sim.monitor._newer_good = hanging, hanging.copy()
+    sim.world.set_vertices(start + (2.0, 0.0, 0.0))
+    sim.monitor.settled = False
+    return start
+
+
 def short_fold(backend: SimBackend) -> PickPlace:
     """The left waist corner 5 cm outwards, 5 cm up: the shortest pick&place with a retreat."""
     waist = backend.observe().truth["keypoints"]["left_waist"]
@@ -337,13 +349,7 @@ def test_cloth_off_the_table_puts_it_back_where_the_action_found_it(small_backen
     before = backend.observe().truth["vertices"]
     m = backend.start(short_fold(backend))
     m.poll()  # on its way to the grasp, nothing held
-    # It slides over the edge: the states the monitor keeps already hang past it ...
-    start = backend.world.vertices()
-    edge = backend.world.config.table_half[0] + backend.fault_limits.off_table
-    hanging = start + (edge + 0.01 - start[:, 0].max(), 0.0, 0.0)
-    backend.monitor.last_good, backend.monitor._newer_good = hanging, hanging.copy()
-    backend.world.set_vertices(start + (2.0, 0.0, 0.0))  # ... and then it is gone
-    backend.monitor.settled = False
+    slide_off_the_table(backend)
     assert run(m) is MotionStatus.FAILURE
     assert "left the table" in m.reason and "put back where the action found it" in m.reason, m.reason
     np.testing.assert_allclose(backend.world.vertices(), before, atol=1e-5)

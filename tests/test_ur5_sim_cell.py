@@ -12,7 +12,7 @@ import numpy as np
 import py_trees
 import pytest
 
-from test_sim_backend import run
+from test_sim_backend import run, slide_off_the_table
 from test_ur5_support import write_config
 
 from funnels.behaviours import runner
@@ -75,12 +75,7 @@ def test_cloth_off_the_table_in_the_cell_puts_it_back_where_the_action_found_it(
         m = cell.start(PickPlace(pick=tuple(float(c) for c in pick),
                                  place=(float(pick[0]) - 0.1, float(pick[1]) + 0.1, 0.0), lift=0.1))
         assert m.status is MotionStatus.RUNNING, m.reason
-        start = sim.world.vertices()
-        hanging = start + (sim.world.config.table_half[0] + sim.fault_limits.off_table + 0.01
-                           - start[:, 0].max(), 0.0, 0.0)
-        sim.monitor.last_good, sim.monitor._newer_good = hanging, hanging.copy()
-        sim.world.set_vertices(start + (2.0, 0.0, 0.0))  # slid off
-        sim.monitor.settled = False
+        start = slide_off_the_table(sim)
         assert run(m) is MotionStatus.FAILURE
         assert "left the table" in m.reason and "put back where the action found it" in m.reason, m.reason
         np.testing.assert_allclose(sim.world.vertices(), start, atol=1e-5)
