@@ -297,6 +297,28 @@ def test_expert_flings_when_no_correction_passes_the_dry_run(backend: SimBackend
     assert not isinstance(offered, Fling) and len(asked) == 4 and offered not in asked
 
 
+def test_expert_does_not_offer_the_refused_pick_place_again_next_door(backend: SimBackend, canonical_shirt) -> None:
+    """After a pick&place is refused (the cloth is back where that action found it), the
+    expert's next correction picks away from it, not the neighbouring vertex of the same
+    misplaced sleeve end, which would be dragged to the neighbouring goal and fail the same
+    way (before: 1-4 cm from the refused pick)."""
+    from funnels.skills.policies.expert import ExpertPolicy
+
+    backend.reset(canonical_shirt)
+    v = backend.world.vertices()
+    end = np.asarray(backend.observe().truth["keypoints"]["left_sleeve"])
+    v[np.linalg.norm(v[:, :2] - end[:2], axis=1) < 0.08, 1] += 0.12  # the sleeve end out of place
+    backend.world.set_vertices(v)
+    obs = backend.observe()
+    expert = ExpertPolicy()
+    refused = [expert.act(obs, Pose2D(), primitives=("pick_place",))]
+    for _ in range(2):  # as the funnel does: refusals pile up until an action runs (3 end it)
+        action = expert.act(obs, Pose2D(), primitives=("pick_place",), refused=refused)
+        assert isinstance(action, PickPlace)
+        assert min(np.linalg.norm(np.subtract(action.pick, a.pick)) for a in refused) >= expert.refused_radius
+        refused.append(action)
+
+
 def test_nested_settings_from_a_tree_file_reach_the_world() -> None:
     b = SimBackend(world={"material": {"friction": 0.3}, "table_friction": 0.9})
     try:

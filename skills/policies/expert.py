@@ -63,6 +63,10 @@ class ExpertPolicy:
         drag_lift: lift of the two-arm drag (m): low, so the garment slides, not folds.
         wider_grasps: the further grasp separations (m) tried when a fling is infeasible.
         max_correction_checks: dry runs spent on finding a feasible correction.
+        refused_radius: a pick&place is not offered with its pick this close (m) to one
+            refused since the last action that ran: the cloth is back where that action
+            found it, and a neighbouring vertex dragged to its neighbouring goal fails the
+            same way.
     """
 
     name = "expert"
@@ -85,6 +89,7 @@ class ExpertPolicy:
         drag_lift: float = 0.06,
         wider_grasps: Sequence[float] = (0.25, 0.35),
         max_correction_checks: int = 6,
+        refused_radius: float = 0.05,
     ) -> None:
         self.pick_place_above = pick_place_above
         self.pick_place_above_coverage = pick_place_above_coverage
@@ -101,6 +106,7 @@ class ExpertPolicy:
         self.drag_lift = drag_lift
         self.candidate_separations = (min_grasp_separation, *wider_grasps)
         self.max_correction_checks = max_correction_checks
+        self.refused_radius = refused_radius
         self.last_info: dict[str, Any] = {}
 
     def act(self, obs: Observation, target: Pose2D, *, primitives: Sequence[str] = ("fling", "pick_place"),
@@ -274,7 +280,7 @@ class ExpertPolicy:
         shape = np.linalg.norm(verts[:, :2] - aligned, axis=1)
         shape[~visible] = -1.0
         pose = float(np.linalg.norm(aligned - goal[:, :2], axis=1).max())
-        skip = {tuple(np.round(a.pick, 4)) for a in refused if isinstance(a, PickPlace)}
+        refused_picks = np.array([a.pick for a in refused if isinstance(a, PickPlace)]).reshape(-1, 3)
         if pose >= self.min_pose_correction and (shape.max() < max(self.shape_first_above, pose)
                                                  or any(isinstance(a, PickPlace) for a in refused)):
             action = drag()
@@ -284,7 +290,7 @@ class ExpertPolicy:
             if shape[i] < self.min_correction:
                 break
             pick = tuple(float(c) for c in verts[i])
-            if tuple(np.round(pick, 4)) in skip:
+            if len(refused_picks) and np.linalg.norm(refused_picks - pick, axis=1).min() < self.refused_radius:
                 continue
             action = PickPlace(pick=pick, place=(float(aligned[i, 0]), float(aligned[i, 1]), 0.0), lift=self.lift)
             if ok(action):
