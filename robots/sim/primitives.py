@@ -208,7 +208,7 @@ class SimMotion:
                 if self._advance_one():
                     break
         except Exception as exc:  # pybullet errors must end the motion, never hang it
-            self._fail(f"{self.name}: simulator error: {exc}", restore=True)
+            self._fail(f"{self.name}: simulator error: {exc}")
         self.ticks += 1
         b._log_tick(self)
         return self.status
@@ -266,11 +266,11 @@ class SimMotion:
                 # and every later action failed at its first step (fold_pants, 3 refusals,
                 # measured), so the refused action is undone whole.
                 self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
-                           "the cloth put back where the action found it", restore=True, to=self.start_positions)
+                           "the cloth put back where the action found it", to=self.start_positions)
                 return True
             elif fault:
                 self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
-                           "restored the last good state", restore=True)
+                           "restored the last good state")
                 return True
         if not in_plan or self.t >= self.plan.duration:
             if self.plan.tool == "iron":
@@ -314,14 +314,14 @@ class SimMotion:
             self.status = MotionStatus.SUCCESS
         self.b._motion_ended(self)
 
-    def _fail(self, reason: str, restore: bool, to: np.ndarray | None = None) -> None:
-        """End the motion; ``restore``: the cloth goes back to ``to`` (else the last good state)."""
+    def _fail(self, reason: str, to: np.ndarray | None = None) -> None:
+        """End the motion; the cloth goes back to ``to``, or else to the last good state."""
         self.b.world.release_all()
         self.status = MotionStatus.FAILURE
         self.reason = reason
-        if restore and to is not None:
+        if to is not None:
             self.b.restore_state(to)
-        elif restore:
+        else:
             self.b.restore_last_good()
         self.b._motion_ended(self)
 
