@@ -10,7 +10,9 @@ the task's canonical shirt laid exactly at the two targets scores about 0.9 each
     python bench/iron_table.py [--n 10] [--out runs/iron_table]
 
 Rows go to OUT/rows.jsonl as each task ends (Ctrl-C keeps them; a second run skips the
-tasks already there). Prints a table and one summary line.
+tasks already there). Each row holds the digest of the code and trees it ran with, and a
+second run with other code or trees is refused rather than mixed into the same table.
+Prints a table and one summary line.
 """
 
 from __future__ import annotations
@@ -46,6 +48,18 @@ def one_task(seed: int) -> dict:
                                                      ("ironed.left", "ironed.right", "funnel_left.iou", "funnel_right.iou")})
 
 
+def code_and_trees() -> str:
+    """The sim/skill/perception code digest (the one reference folds are named by) and the trees'."""
+    import hashlib
+
+    from funnels.robots.sim.reference import code_version
+
+    digest = hashlib.sha1(code_version().encode())
+    for path in sorted((ROOT / "trees").rglob("*.yaml")):
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:12]
+
+
 def fmt(v) -> str:
     return "-" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
 
@@ -63,6 +77,12 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     rows_path = args.out / "rows.jsonl"
     rows = [json.loads(line) for line in rows_path.read_text().splitlines()] if rows_path.exists() else []
+    code = code_and_trees()
+    other = sorted({r.get("code", "unrecorded") for r in rows} - {code})
+    if other:
+        print(f"{rows_path}: its rows ran with other code or trees ({', '.join(other)}; now {code}): "
+              "give another --out", file=sys.stderr)
+        return 2
     done = {r["seed"] for r in rows}
     ctx = mp.get_context("spawn")
     try:
@@ -76,6 +96,7 @@ def main() -> int:
                 row = dict(seed=seed, status="ERROR", reason=f"{type(exc).__name__}: {exc}", wall_s=0.0, sim_s=0.0)
             if row["status"] == "INTERRUPTED":  # Ctrl-C reached the task first: not a result
                 raise KeyboardInterrupt
+            row["code"] = code
             rows.append(row)
             with rows_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
