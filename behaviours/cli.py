@@ -127,6 +127,8 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--funnel-attempts", type=int, default=3,
                    help="funnel row: funnels (each after the first from a fresh fling) until the keypoints are found, "
                         "as trees/subtrees/funnel_keypoints.yaml")
+    f.add_argument("--until-iou", type=float, metavar="IOU",
+                   help="IoU at which the funnel and fling rows stop (default 0.75, as the trees' funnel_keypoints)")
     f.add_argument("--detector", default="template", choices=["template", "learned", "truth"],
                    help="keypoint detector the folds use")
     which = f.add_mutually_exclusive_group()
@@ -371,6 +373,10 @@ def cmd_eval_fold(args: argparse.Namespace) -> int:
         raise BadInput(f"{args.tasks}: expected at least one task, got {count if count == 0 else f'--n {args.n}'}")
     if args.resume and args.out is None:
         raise BadInput("--resume needs --out: the folder of the evaluation to go on with")
+    if args.until_iou is not None and not 0.0 < args.until_iou <= 1.0:
+        raise BadInput(f"--until-iou: expected an IoU in (0, 1], got {args.until_iou}")
+    # Only when given, so the runs stored before the option existed still resume.
+    until = {} if args.until_iou is None else {"stop_iou": args.until_iou}
     out = args.out or Path("runs") / f"eval-fold-{time.strftime('%Y%m%d-%H%M%S')}"
     start = time.monotonic()
     try:
@@ -378,6 +384,7 @@ def cmd_eval_fold(args: argparse.Namespace) -> int:
                                          ray_address=args.ray_address, starts=starts, policy=policy_spec(args.policy),
                                          steps=args.steps, fling_steps=args.fling_steps,
                                          funnel_attempts=args.funnel_attempts, detector=args.detector, out=out,
+                                         **until,
                                          resume=args.resume,
                                          images=str((out / "images").resolve()) if args.images else None,
                                          references=str((out / "references").resolve()))

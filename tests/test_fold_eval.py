@@ -223,6 +223,23 @@ def test_unknown_start_is_one_line_naming_the_choices(tmp_path: Path, capsys) ->
     assert "--starts" in err and "crumpled, coverage, fling, funnel" in err and "flop" in err and len(err.splitlines()) == 1
 
 
+def test_until_iou_reaches_the_episodes_and_a_bad_one_is_one_line(tmp_path: Path, capsys, monkeypatch) -> None:
+    from funnels.robots.sim.tasks import make_task, save_tasks
+    from funnels.skills import evaluate
+
+    tasks = tmp_path / "t.npz"
+    save_tasks([make_task("shirt", "canonical", 0, 0)], tasks)
+    assert main(["eval", "fold", "--tasks", str(tasks), "--until-iou", "1.5"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--until-iou" in err and "1.5" in err and len(err.splitlines()) == 1
+    asked = []
+    monkeypatch.setattr(evaluate, "evaluate_fold", lambda tasks, **kw: asked.append(kw) or [])
+    main(["eval", "fold", "--tasks", str(tasks), "--until-iou", "0.6", "--out", str(tmp_path / "out")])
+    main(["eval", "fold", "--tasks", str(tasks), "--out", str(tmp_path / "out")])
+    assert asked[0]["stop_iou"] == 0.6
+    assert "stop_iou" not in asked[1]  # the default: the key of runs stored before the option
+
+
 def test_a_file_that_is_not_a_task_file_is_one_line_naming_it(tmp_path: Path, capsys) -> None:
     tasks = tmp_path / "notes.npz"
     tasks.write_text("not numpy")
