@@ -29,6 +29,9 @@ class BehaviourCrashed(Exception):
         self.node = node
         self.error = error
 
+    def __reduce__(self):  # rebuilt from its own arguments when it crosses to another process
+        return type(self), (self.node, self.error)
+
 
 class FunnelsBehaviour(py_trees.behaviour.Behaviour):
     """A py_trees behaviour with typed parameters and declared blackboard ports.

@@ -35,6 +35,9 @@ class ExpressionError(Exception):
         self.message = message
         self.column = column
 
+    def __reduce__(self):  # rebuilt from its own arguments when it crosses to another process
+        return type(self), (self.message, self.column)
+
 
 class MissingKey(ExpressionError):
     """A name in the expression is not (yet) on the blackboard."""

@@ -49,6 +49,10 @@ class ConditionError(Exception):
     def __init__(self, source: str, message: str) -> None:
         super().__init__(f"{source}: {message}")
         self.source = source
+        self.message = message
+
+    def __reduce__(self):  # rebuilt from its own arguments when it crosses to another process
+        return type(self), (self.source, self.message)
 
 
 class Until(py_trees.decorators.Decorator):

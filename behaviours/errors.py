@@ -29,6 +29,9 @@ class TreeError(Exception):
         self.diagnostics = diagnostics
         super().__init__("\n".join(str(d) for d in diagnostics))
 
+    def __reduce__(self):  # rebuilt from its own arguments when it crosses to another process
+        return type(self), (self.diagnostics,)
+
 
 def display_path(path: Path | str) -> str:
     """A path as the user would type it: relative to the working directory when below it."""

@@ -357,3 +357,28 @@ def test_the_readmes_own_task_is_the_shipped_two_poses_tree(tmp_path: Path) -> N
         load_tree(tmp_path / "two_poses.yaml")
     said = [str(d).split("two_poses.yaml:", 1)[1] for d in exc.value.diagnostics]
     assert said == [line.split("two_poses.yaml:", 1)[1] for line in quoted]
+
+
+def _package_errors() -> list[BaseException]:
+    from funnels.behaviours.behaviour import BehaviourCrashed
+    from funnels.behaviours.conditions import ExpressionError, MissingKey
+    from funnels.behaviours.decorators import ConditionError
+    from funnels.behaviours.errors import Diagnostic
+    from funnels.robots.ur5.config import ConfigError
+
+    where = [Diagnostic("trees/t.yaml", 3, 7, "unknown node type 'flign'")]
+    return [BehaviourCrashed("fold_half", ValueError("no cloth")), TreeError(where), ConfigError(where),
+            ConditionError("trees/t.yaml:9:5", "name 'x' is not defined"), ExpressionError("bad token", 4),
+            MissingKey("no key 'fold'", 0)]
+
+
+@pytest.mark.parametrize("error", _package_errors(), ids=lambda e: type(e).__name__)
+def test_errors_cross_to_another_process_intact(error: BaseException) -> None:
+    """Benches and `funnels eval` run episodes in worker processes: an error raised there
+    comes back whole (before, a crashed behaviour's error could not be unpickled, and the
+    multiprocessing pool waiting for it hung for ever)."""
+    import pickle
+
+    back = pickle.loads(pickle.dumps(error))
+    assert type(back) is type(error) and str(back) == str(error)
+    assert {k: str(v) for k, v in vars(back).items()} == {k: str(v) for k, v in vars(error).items()}
