@@ -319,6 +319,31 @@ def test_expert_does_not_offer_the_refused_pick_place_again_next_door(backend: S
         refused.append(action)
 
 
+def test_a_seed_whose_garment_blows_up_at_generation_gets_the_next_instance(monkeypatch) -> None:
+    """A reset from the seed skips a garment instance whose every drop blows up (the ironing
+    scene's seed 7 did: the tree crashed at reset_garment), with a warning, as generate_tasks does."""
+    import funnels.robots.sim.backend as sim_backend
+    from funnels.robots.sim.garments import seeds_for_split
+    from funnels.robots.sim.tasks import BlowUp
+
+    real = sim_backend.make_task
+    first = seeds_for_split("shirt", "test", 2, start=3 * 1000)  # the seed's first two test-split garments
+
+    def blows_up_once(category, kind, inst, *args, **kwargs):
+        if inst == first[0]:
+            raise BlowUp("task generation blew up 3 times (vertex speed 87.9 m/s)")
+        return real(category, kind, inst, *args, **kwargs)
+
+    monkeypatch.setattr(sim_backend, "make_task", blows_up_once)
+    b = SimBackend(image_size=64, vertex_budget=240, seed=3, split="test", generation=CHEAP)
+    try:
+        with pytest.warns(UserWarning, match=f"instance {first[0]} skipped: task generation blew up"):
+            b.reset()
+        assert b.task.instance_seed == first[1] and b.task.split == "test"
+    finally:
+        b.close()
+
+
 def test_nested_settings_from_a_tree_file_reach_the_world() -> None:
     b = SimBackend(world={"material": {"friction": 0.3}, "table_friction": 0.9})
     try:

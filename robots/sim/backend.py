@@ -38,10 +38,12 @@ from ..plans import PlanConfig, plan_action
 from .camera import BACK_RGB, BOARD_RGB, FRONT_RGB, TABLE_RGB, CameraConfig, make_camera, render
 from .garments import BACK, Garment
 from .primitives import ClothMonitor, FaultLimits, SettleConfig, SimMotion
-from .tasks import GenerationConfig, Task, make_task
+from .tasks import BlowUp, GenerationConfig, Task, make_task
 from .world import SimWorld, WorldConfig, rest_edge_lengths
 
 __all__ = ["SimBackend"]
+
+SPARE_INSTANCES = 5  # garment instances a seed's reset tries before it gives up
 
 
 class SimBackend:
@@ -160,17 +162,31 @@ class SimBackend:
                 break
         self._clock += dt
 
+    def _generate_task(self) -> Task:
+        """The seed's next task. As ``generate_tasks`` does, a garment instance whose every
+        drop blows up is skipped for the next one of the split (the ironing scene's seed 7,
+        measured: three blow-ups, and the tree crashed at its reset)."""
+        import warnings
+
+        from .garments import seeds_for_split
+
+        skipped = []
+        for inst in seeds_for_split(self.category, self.split, SPARE_INSTANCES, start=self.seed * 1000 + self._episode):
+            try:
+                return make_task(self.category, self.kind, inst, self.seed * 7919 + self._episode,
+                                 world=self.world, vertex_budget=self.vertex_budget, gen=self.generation,
+                                 scene=self.scene)
+            except BlowUp as exc:
+                skipped.append(f"instance {inst}: {exc}")
+                warnings.warn(f"{self.category} instance {inst} skipped: {exc}", stacklevel=3)
+        raise BlowUp(f"no {self.category} task for seed {self.seed}: " + "; ".join(skipped))
+
     def reset(self, task: Task | None = None) -> None:
         """Load ``task`` (exact stored positions), or generate one from the seed."""
         self._cancel_running()
         self._cancel_prefetches()  # the last task's references are not needed any more
         if task is None:
-            from .garments import seeds_for_split
-
-            inst = seeds_for_split(self.category, self.split, 1, start=self.seed * 1000 + self._episode)[0]
-            task = make_task(self.category, self.kind, inst, self.seed * 7919 + self._episode,
-                             world=self.world, vertex_budget=self.vertex_budget, gen=self.generation,
-                             scene=self.scene)
+            task = self._generate_task()
         self._episode += 1
         self.task = task
         self.garment = task.garment()

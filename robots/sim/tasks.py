@@ -205,7 +205,7 @@ def make_task(
                             tuple(float(g) for g in goal_pose), goal, seed, vertex_budget, scene, params)
             except BlowUp as exc:  # not reproducible from the same positions: redraw
                 last = exc
-        raise RuntimeError(f"task generation blew up {gen.max_retries} times ({last})")
+        raise BlowUp(f"task generation blew up {gen.max_retries} times ({last})")
     finally:
         if own:
             world.close()
