@@ -52,7 +52,8 @@ class FaultLimits:
         recoveries_after_release: a blow-up once both grippers have let go is the
             stacked layers' self-collision, not the action (folds blew up in their
             retreat, measured): the last good state is restored and the motion goes on,
-            this many times at most; before the release a blow-up fails the motion. Cloth
+            this many times at most; before the release a blow-up fails the motion. An
+            iron stroke, which never touches the cloth in this sim, is forgiven the same. Cloth
             that leaves the table always fails it (a fold that dragged the shirt off the
             table, restored to a state already sliding off, was measured as a fold), and
             goes back to where the motion started.
@@ -257,7 +258,7 @@ class SimMotion:
             w.step(self.substeps)
             self.physics_steps += 1
             fault = b.monitor.after_step(w.vertices())
-            if (fault and fault.blew_up and self._released()
+            if (fault and fault.blew_up and self._hands_off()
                     and len(self.recovered) < b.fault_limits.recoveries_after_release):
                 self.recovered.append(f"{fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)})")
                 b.restore_last_good()
@@ -280,11 +281,15 @@ class SimMotion:
                 return True
         return False
 
-    def _released(self) -> bool:
-        """The plan grasped cloth, every gripper event is done and nothing is held (an iron
-        stroke or a plan without grasps never counts: its blow-ups are its own)."""
-        return (bool(self.plan.events) and self.plan.tool != "iron"
-                and self._next_event >= len(self.plan.events) and not self.b.world.holding())
+    def _hands_off(self) -> bool:
+        """Nothing the plan does touches the cloth now, so a blow-up is the cloth's own: the
+        plan grasped cloth and has let go of it all, or it is an iron stroke (the sim's iron
+        has no collision shape: a stroke blew up the funnelled shirt in its lift, measured,
+        bench/iron_table.py task 6). A plan without grasps (Home) never counts."""
+        if self.plan.tool == "iron":
+            return True
+        return (bool(self.plan.events) and self._next_event >= len(self.plan.events)
+                and not self.b.world.holding())
 
     def _handle(self, ev) -> None:
         w = self.b.world
