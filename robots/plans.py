@@ -32,6 +32,8 @@ class PlanConfig:
     Attributes:
         travel_speed: free moves with nothing grasped.
         carry_speed: moves while holding cloth (pick&place).
+        fold_carry_speed: the same in a dual-arm pick&place (the folds): its lift, carry
+            and lower are most of a fold's physics, run at 1/480 s (bench/fold_speed.py).
         lift_speed: fling lift.
         approach: height above a grasp point the arm comes down from.
         release_height: EE height above the place point at release (pick&place).
@@ -51,6 +53,7 @@ class PlanConfig:
 
     travel_speed: float = 0.6
     carry_speed: float = 0.2
+    fold_carry_speed: float = 0.2
     lift_speed: float = 0.6
     approach: float = 0.08
     release_height: float = 0.02
@@ -225,17 +228,18 @@ def plan_action(
     raise TypeError(f"no plan for action {action!r}")
 
 
-def _pick_and_place(b: _Builder, moves: dict[str, tuple[np.ndarray, np.ndarray]], lift: float) -> None:
+def _pick_and_place(b: _Builder, moves: dict[str, tuple[np.ndarray, np.ndarray]], lift: float,
+                    carry_speed: float) -> None:
     cfg = b.cfg
     up = np.array([0.0, 0.0, 1.0])
     b.move({a: pk + up * cfg.approach for a, (pk, _) in moves.items()}, phase="approach")
-    b.move({a: pk for a, (pk, _) in moves.items()}, speed=cfg.carry_speed, phase="descend")
+    b.move({a: pk for a, (pk, _) in moves.items()}, speed=carry_speed, phase="descend")
     for a, (pk, _) in moves.items():
         b.grip(a, True, pk)
     b.wait(cfg.grasp_dwell, phase="grasp")
-    b.move({a: pk + up * lift for a, (pk, _) in moves.items()}, speed=cfg.carry_speed, phase="lift")
-    b.move({a: pl + up * lift for a, (_, pl) in moves.items()}, speed=cfg.carry_speed, phase="carry")
-    b.move({a: pl + up * cfg.release_height for a, (_, pl) in moves.items()}, speed=cfg.carry_speed, phase="lower")
+    b.move({a: pk + up * lift for a, (pk, _) in moves.items()}, speed=carry_speed, phase="lift")
+    b.move({a: pl + up * lift for a, (_, pl) in moves.items()}, speed=carry_speed, phase="carry")
+    b.move({a: pl + up * cfg.release_height for a, (_, pl) in moves.items()}, speed=carry_speed, phase="lower")
     for a in moves:
         b.grip(a, False)
     b.wait(cfg.grasp_dwell, phase="release")
@@ -247,7 +251,7 @@ def plan_pick_place(a: PickPlace, start, home, cfg: PlanConfig, *, arm: str) -> 
     if arm not in ARMS:
         raise ValueError(f"PickPlace needs arm 'left' or 'right' here, got {arm!r}")
     b = _Builder(start, cfg)
-    _pick_and_place(b, {arm: (_p(a.pick), _p(a.place))}, a.lift)
+    _pick_and_place(b, {arm: (_p(a.pick), _p(a.place))}, a.lift, cfg.carry_speed)
     b.move(home, phase="home")
     return b.build(a)
 
@@ -255,7 +259,8 @@ def plan_pick_place(a: PickPlace, start, home, cfg: PlanConfig, *, arm: str) -> 
 def plan_dual_pick_place(a: DualPickPlace, start, home, cfg: PlanConfig) -> Plan:
     """Both arms pick and place at once (a fold)."""
     b = _Builder(start, cfg)
-    _pick_and_place(b, {"left": (_p(a.left[0]), _p(a.left[1])), "right": (_p(a.right[0]), _p(a.right[1]))}, a.lift)
+    _pick_and_place(b, {"left": (_p(a.left[0]), _p(a.left[1])), "right": (_p(a.right[0]), _p(a.right[1]))}, a.lift,
+                    cfg.fold_carry_speed)
     b.move(home, phase="home")
     return b.build(a)
 
