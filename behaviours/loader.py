@@ -57,6 +57,11 @@ class BuiltTree:
 class _Scope:
     prefix: str  # "" for the root file, "/name" for a subtree instance
     remap: dict[str, str] = field(default_factory=dict)  # local key -> absolute key
+    # This file's args with a literal value in this instance (given, or the default): a
+    # parameter fixed when the tree is built (retry.attempts) may take one as "{arg}".
+    literals: dict[str, Any] = field(default_factory=dict)
+    args: set[str] = field(default_factory=set)  # every arg the file declares
+    remapped_at: dict[str, tuple[str, Any]] = field(default_factory=dict)  # arg -> (file, YNode) of the remap
 
     def resolve(self, key: str) -> str:
         return self.remap.get(key) or f"{self.prefix}/{key}"
@@ -121,11 +126,13 @@ class _Loader:
             # A subtree file run or validated on its own: its args are its defaults (or --set);
             # required ones count as given, so the file checks like it does when included.
             for arg, spec in (self.declared_args(doc) or {}).items():
-                if arg not in overrides:
-                    if spec.get("required"):
-                        self.written.add(scope.resolve(arg))
-                    else:
-                        self.initial[scope.resolve(arg)] = spec.get("default")
+                scope.args.add(arg)
+                if arg in overrides:
+                    scope.literals[arg] = overrides[arg]
+                elif spec.get("required"):
+                    self.written.add(scope.resolve(arg))
+                else:
+                    self.initial[scope.resolve(arg)] = scope.literals[arg] = spec.get("default")
             tree_file, root = self.load_file(path.resolve(), display, doc, scope, overrides)
         except TreeError as exc:
             self.errors.extend(exc.diagnostics)
@@ -262,6 +269,9 @@ class _Loader:
             return None
 
         wanted = self.node_name(name_node, display, scope)
+        raw = self.fill_build_args(node_type, raw, display, scope)
+        if raw is None:
+            return None
         params = self.validate_params(node_type, raw, body, display, where)
         if params is None:
             return None
@@ -338,6 +348,7 @@ class _Loader:
         sub_scope = _Scope(instance)
         doc = read_yaml(target, sub_display)
         declared = self.declared_args(doc)
+        sub_scope.args = set(declared or {})
         args_node = body.value.get("args")
         preset: dict[str, Any] = {}
         errors_before = len(self.errors)
@@ -350,8 +361,9 @@ class _Loader:
             if isinstance(value, str) and (m := KEY_REF.match(value)):
                 # A remap is two-way (BehaviorTree.CPP): reads inside the subtree are checked there.
                 sub_scope.remap[arg] = scope.resolve(m.group(1))
+                sub_scope.remapped_at[arg] = (display, at)
             else:
-                self.initial[sub_scope.resolve(arg)] = value
+                self.initial[sub_scope.resolve(arg)] = sub_scope.literals[arg] = value
                 preset[arg] = value
         for arg, spec_arg in (declared or {}).items():
             if arg in spec.args:
@@ -359,7 +371,7 @@ class _Loader:
             if spec_arg.get("required"):
                 self.error(display, body, f"subtree '{spec.file}' needs argument '{arg}'")
                 continue
-            self.initial[sub_scope.resolve(arg)] = spec_arg.get("default")
+            self.initial[sub_scope.resolve(arg)] = sub_scope.literals[arg] = spec_arg.get("default")
             preset[arg] = spec_arg.get("default")
         if len(self.errors) > errors_before:
             return None
@@ -371,6 +383,33 @@ class _Loader:
                 if p.node is root:
                     p.wanted = wanted
         return root
+
+    def fill_build_args(self, node_type: NodeType, raw: dict[str, YNode], display: str,
+                        scope: _Scope) -> dict[str, YNode] | None:
+        """A parameter fixed when the tree is built (not an input, so never read from the
+        blackboard: retry.attempts, timeout.seconds) given as "{arg}", one of its file's
+        args, takes that arg's literal value in this instance. None after an error."""
+        filled = dict(raw)
+        for field_name, node in raw.items():
+            if field_name in node_type.inputs or field_name in node_type.outputs:
+                continue
+            m = KEY_REF.match(node.value) if isinstance(node.value, str) else None
+            if m is None or m.group(1) not in scope.args:
+                continue
+            arg = m.group(1)
+            if arg in scope.literals:
+                filled[field_name] = _node_of(scope.literals[arg], node.line, node.column)
+                continue
+            if arg in scope.remapped_at:  # the caller's line: that is where the fix goes
+                where_file, at = scope.remapped_at[arg]
+                self.error(where_file, at, f"argument '{arg}' sets '{node_type.name}.{field_name}' ({display}:"
+                                           f"{node.line}), which is fixed when the tree is built: give a literal "
+                                           f"value, not the blackboard key '{at.value}'")
+            else:
+                self.error(display, node, f"'{node_type.name}.{field_name}' takes argument '{arg}', which has no "
+                                          f"value here (a required argument: give a default, or --set {arg}=...)")
+            return None
+        return filled
 
     @staticmethod
     def declared_args(doc: YNode) -> dict[str, dict[str, Any]] | None:
@@ -496,6 +535,16 @@ class _Loader:
             return
         line, col = at.key_marks.get(key, (at.line, at.column)) if key else (at.line, at.column)
         self.errors.append(Diagnostic(display, line, col, message))
+
+
+def _node_of(value: Any, line: int, column: int) -> YNode:
+    """Plain data as a YNode tree, every part at one position (where it was referred to)."""
+    if isinstance(value, dict):
+        return YNode({k: _node_of(v, line, column) for k, v in value.items()}, line, column,
+                     {k: (line, column) for k in value})
+    if isinstance(value, list):
+        return YNode([_node_of(v, line, column) for v in value], line, column)
+    return YNode(value, line, column)
 
 
 def _at(where: Diagnostic, message: str) -> Diagnostic:

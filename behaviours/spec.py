@@ -24,7 +24,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from funnels.behaviours.registry import Registry
+from funnels.behaviours.registry import KEY_REF, Registry
 
 NODE_NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$"
 
@@ -70,6 +70,7 @@ def json_schema(registry: Registry) -> dict[str, Any]:
     branches: list[dict[str, Any]] = []
     node_ref = {"$ref": "#/$defs/node"}
     name_prop = {"type": "string", "pattern": NODE_NAME_PATTERN, "description": "unique node name"}
+    build_arg = {"type": "string", "pattern": KEY_REF.pattern, "description": "an argument of this file, \"{arg}\""}
 
     def model_schema(model: type[BaseModel]) -> dict[str, Any]:
         schema = model.model_json_schema(ref_template="#/$defs/{model}")
@@ -81,6 +82,9 @@ def json_schema(registry: Registry) -> dict[str, Any]:
     for node_type in registry.all():
         body = model_schema(node_type.validator)
         body["description"] = node_type.doc
+        for field_name, prop in body["properties"].items():  # fixed at build time: a literal or "{arg}"
+            if field_name != "name" and field_name not in node_type.inputs and field_name not in node_type.outputs:
+                body["properties"][field_name] = {"anyOf": [prop, build_arg], "description": prop.get("description", "")}
         if node_type.children == "many":
             body["properties"]["children"] = {"type": "array", "items": node_ref}
             body.setdefault("required", []).append("children")

@@ -90,6 +90,58 @@ def test_subtree_instances_are_isolated_and_remapped() -> None:
     assert "/done" not in storage
 
 
+def test_subtree_args_set_parameters_fixed_at_build_time(tmp_path: Path) -> None:
+    """retry.attempts is built into the tree, not read from the blackboard: a subtree's
+    "{attempts}" takes each instance's literal argument, or the file's default."""
+    write(tmp_path, """
+        name: tries
+        args:
+          attempts: {default: 2}
+          tries: {required: true}
+        root:
+          retry:
+            attempts: "{attempts}"
+            child:
+              sequence:
+                - count: {key: "{tries}"}
+                - fail: {reason: "never works"}
+    """, name="tries.yaml")
+    path = write(tmp_path, """
+        name: t
+        blackboard: {given: 0, default: 0}
+        report: [given, default]
+        root:
+          sequence:
+            memory: true
+            children:
+              - force_success: {child: {subtree: {file: tries.yaml, args: {attempts: 4, tries: "{given}"}}}}
+              - force_success: {child: {subtree: {file: tries.yaml, args: {tries: "{default}"}}}}
+    """)
+    result, _, _ = run_file(path)
+    assert result.status == "SUCCESS", result.reason
+    assert result.report == {"given": 4, "default": 2}
+    # A blackboard key has no value until the tree runs: refused, at the caller's line.
+    bad = write(tmp_path, """
+        name: t
+        blackboard: {n: 3, tries: 0}
+        root:
+          subtree: {file: tries.yaml, args: {attempts: "{n}", tries: "{tries}"}}
+    """, name="bad.yaml")
+    with pytest.raises(TreeError) as err:
+        load_tree(bad)
+    assert [(Path(d.file).name, d.line) for d in err.value.diagnostics] == [("bad.yaml", 5)]
+    assert "argument 'attempts' sets 'retry.attempts'" in err.value.diagnostics[0].message
+    # A subtree file run on its own: a required argument used so has no value.
+    write(tmp_path, """
+        name: needs
+        args: {attempts: {required: true}}
+        root: {retry: {attempts: "{attempts}", child: {fail: {}}}}
+    """, name="needs.yaml")
+    with pytest.raises(TreeError, match="takes argument 'attempts', which has no value here"):
+        load_tree(tmp_path / "needs.yaml")
+    assert load_tree(tmp_path / "needs.yaml", overrides={"attempts": 5}).root.num_failures == 5
+
+
 def test_timeout_reads_the_run_clock_not_the_wall_clock(tmp_path: Path) -> None:
     path = write(tmp_path, """
         name: t

@@ -1,0 +1,4 @@
+name: t
+blackboard: {n: 3}
+root:
+  subtree: {file: parts/retry_arg.yaml, args: {attempts: "{n}"}}
