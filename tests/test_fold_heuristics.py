@@ -145,3 +145,25 @@ def test_picks_move_onto_the_cloth_seen_now_or_are_refused() -> None:
     assert moved.left[1] == action.left[1] and moved.right[1] == action.right[1]  # places unchanged
     with pytest.raises(SkillError, match=r"left pick .* 6 cm from the cloth now"):
         grasp_on_cloth(action, obs, inset=0.01, max_shift=0.04, who="fold_half")
+
+
+def test_fold_carry_speed_sets_the_folds_held_phases_only() -> None:
+    """The folds' lift, carry and lower run at PlanConfig.fold_carry_speed (they are most of
+    a fold's physics); a one-arm pick&place keeps carry_speed."""
+    from funnels.robots.base import PickPlace
+    from funnels.robots.plans import PlanConfig, plan_action
+
+    start = home = {"left": np.array([-0.3, 0.0, 0.3]), "right": np.array([0.3, 0.0, 0.3])}
+    fold = DualPickPlace(left=([-0.5, -0.2, 0.0], [-0.1, -0.3, 0.0]), right=([0.5, -0.2, 0.0], [0.1, -0.3, 0.0]))
+    drag = PickPlace(pick=[0.2, 0.1, 0.0], place=[0.2, -0.2, 0.0], arm="right")
+
+    def phases(action, **cfg) -> dict[str, float]:
+        plan = plan_action(action, start, home, PlanConfig(**cfg))
+        return {name: t1 - t0 for t0, t1, name in plan.phases}
+
+    slow, fast = phases(fold, fold_carry_speed=0.2), phases(fold, fold_carry_speed=0.4)
+    for held in ("lift", "carry", "lower"):
+        assert fast[held] == pytest.approx(slow[held] / 2)
+    assert fast["approach"] == pytest.approx(slow["approach"])  # free moves: travel_speed
+    assert phases(drag, fold_carry_speed=0.4) == phases(drag, fold_carry_speed=0.2)
+    assert phases(drag, carry_speed=0.4)["carry"] == pytest.approx(phases(drag)["carry"] / 2)
