@@ -7,7 +7,7 @@ the two funnels' IoU, and ``ironed.left`` / ``ironed.right``: the most of each o
 cloth's own halves that lay flat on the board in any stroke (skills/iron.py). For scale,
 the task's canonical shirt laid exactly at the two targets scores about 0.9 each.
 
-    python bench/iron_table.py [--n 10] [--out runs/iron_table]
+    python bench/iron_table.py [--n 10] [--only 0,3,7] [--workers 1] [--out runs/iron_table]
 
 Rows go to OUT/rows.jsonl as each task ends (Ctrl-C keeps them; a second run skips the
 tasks already there). Each row holds the digest of the code and trees it ran with, and a
@@ -22,6 +22,8 @@ import json
 import multiprocessing as mp
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +50,14 @@ def one_task(seed: int) -> dict:
                                                      ("ironed.left", "ironed.right", "funnel_left.iou", "funnel_right.iou")})
 
 
+def safe_task(seed: int) -> dict:
+    """one_task, with a crash as a row (a worker's exception would not name its task)."""
+    try:
+        return one_task(seed)
+    except Exception as exc:  # noqa: BLE001 - one task's crash is a row, not the end of the run
+        return dict(seed=seed, status="ERROR", reason=f"{type(exc).__name__}: {exc}", wall_s=0.0, sim_s=0.0)
+
+
 def code_and_trees() -> str:
     """The sim/skill/perception code digest (the one reference folds are named by) and the trees'."""
     import hashlib
@@ -72,8 +82,15 @@ def number(v) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=10)
+    ap.add_argument("--only", default=None, help="comma-separated task seeds instead of 0..N-1")
+    ap.add_argument("--workers", type=int, default=1, help="tasks at once (each in a fresh process)")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "iron_table")
     args = ap.parse_args()
+    try:
+        seeds = [int(s) for s in args.only.split(",")] if args.only else list(range(args.n))
+    except ValueError:
+        print(f"--only expects comma-separated task seeds, found {args.only!r}", file=sys.stderr)
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
     rows_path = args.out / "rows.jsonl"
     rows = [json.loads(line) for line in rows_path.read_text().splitlines()] if rows_path.exists() else []
@@ -86,25 +103,24 @@ def main() -> int:
     done = {r["seed"] for r in rows}
     ctx = mp.get_context("spawn")
     try:
-        for seed in range(args.n):
-            if seed in done:
-                continue
-            try:
-                with ctx.Pool(1) as pool:
-                    row = pool.apply(one_task, (seed,))
-            except Exception as exc:  # noqa: BLE001 - one task's crash is a row, not the end of the run
-                row = dict(seed=seed, status="ERROR", reason=f"{type(exc).__name__}: {exc}", wall_s=0.0, sim_s=0.0)
-            if row["status"] == "INTERRUPTED":  # Ctrl-C reached the task first: not a result
-                raise KeyboardInterrupt
-            row["code"] = code
-            rows.append(row)
-            with rows_path.open("a") as f:
-                f.write(json.dumps(row) + "\n")
-            print(f"task {seed}: {row['status']} left {fmt(row.get('ironed.left'))} right {fmt(row.get('ironed.right'))} "
-                  f"({row['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+        # One fresh process per task; a worker that dies (a pybullet crash) ends the run
+        # with what ran kept, where a multiprocessing.Pool would wait for it for ever.
+        with ProcessPoolExecutor(max(1, args.workers), mp_context=ctx, max_tasks_per_child=1) as pool:
+            for future in as_completed([pool.submit(safe_task, s) for s in seeds if s not in done]):
+                row = future.result()
+                if row["status"] == "INTERRUPTED":  # Ctrl-C reached the task first: not a result
+                    raise KeyboardInterrupt
+                row["code"] = code
+                rows.append(row)
+                with rows_path.open("a") as f:
+                    f.write(json.dumps(row) + "\n")
+                print(f"task {row['seed']}: {row['status']} left {fmt(row.get('ironed.left'))} "
+                      f"right {fmt(row.get('ironed.right'))} ({row['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+    except BrokenProcessPool as exc:
+        print(f"a task's process died ({exc}); {len(rows)} rows kept in {rows_path}", file=sys.stderr)
     except KeyboardInterrupt:
         print(f"interrupted; {len(rows)} rows kept in {rows_path}", file=sys.stderr)
-    rows = sorted((r for r in rows if r["seed"] < args.n), key=lambda r: r["seed"])
+    rows = sorted((r for r in rows if r["seed"] in seeds), key=lambda r: r["seed"])
     cols = ("seed", "status", "funnel_left.iou", "ironed.left", "funnel_right.iou", "ironed.right", "wall_s")
     print(" | ".join(cols))
     for r in rows:
