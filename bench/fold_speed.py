@@ -1,8 +1,8 @@
 """Fold speed: the same funnelled shirts folded at each fold carry speed, side by side.
 
 The two folds are most of `funnels run trees/fold_shirt.yaml`'s wall time: their lift, carry
-and lower run at 1/480 s (``PlanConfig.fold_carry_speed``, 0.2 m/s peak). This bench asks
-what a faster carry costs in fold quality, on folds that differ in nothing else:
+and lower run at 1/480 s (the fold skills' ``speed``, the peak while holding the cloth). This
+bench asks what a faster fold costs in fold quality, on folds that differ in nothing else:
 
 1. funnel N unseen hard shirts as fold_shirt.yaml does (expert, up to 3 x 10 steps until
    IoU 0.75, template keypoints), each in a fresh process, and keep the cloth where the
@@ -13,6 +13,8 @@ what a faster carry costs in fold quality, on folds that differ in nothing else:
    at its own speed (what ``measure_fold`` does) and against the slowest speed's reference.
 
     python bench/fold_speed.py [--n 16] [--speeds 0.2,0.3,0.4] [--workers 2] [--out runs/fold_speed]
+
+The first speed is the base. The funnels run at the default settings, whatever the speeds.
 
 Every job's result is a file under --out, so a run stopped with Ctrl-C goes on where it
 stopped (same code: each file is named by the code digest). Prints one row per speed and
@@ -33,10 +35,6 @@ import numpy as np
 from funnels.skills import evaluate
 
 TARGET = {"x": 0.0, "y": 0.0, "theta": 0.0}
-
-
-def backend_config(speed: float) -> dict:
-    return {"plans": {"fold_carry_speed": speed}}
 
 
 def funnel_state(tasks: str, index: int, *, out: str) -> int:
@@ -77,22 +75,24 @@ def fold_state(tasks: str, index: int, speed: float, *, states: str, references:
     from funnels.robots.sim.tasks import load_tasks
     from funnels.skills.canonicalize import Target
     from funnels.skills.episode import REFERENCE_LIFT, reference_key
+    from funnels.skills.fold import FOLD_SEQUENCES
 
     state = np.load(Path(states) / f"{index:03d}.npz")
     row = {"index": index, "speed": speed, "iou": float(state["iou"]), "success": False, "r_unf": math.nan,
            "success_base": False, "r_unf_base": math.nan, "fold_error": "", "fold_sim_s": 0.0,
            "physics_steps": 0, "recovered": 0, "fold_wall_s": 0.0}
-    sim = make_backend("sim", backend_config(speed))
+    sim = make_backend("sim", {})
     try:
         task = load_tasks(tasks)[index]
         sim.reset(task)
-        evaluate._task_references(sim, tasks, index, TARGET, references)  # stored by stage 2
+        evaluate._task_references(sim, tasks, index, TARGET, references, speed)  # stored by stage 2
         sim.restore_state(state["vertices"])
         sim.bring_to_rest()
         motions = []
         started = sim.start
         sim.start = lambda action: (motions.append(started(action)), motions[-1])[1]
-        folds = "\n".join(f'    - {n}: {{keypoints: "{{keypoints}}"}}' for n in ("fold_sleeves", "fold_half"))
+        folds = "\n".join(f'    - {n}: {{keypoints: "{{keypoints}}", speed: {speed}}}'
+                          for n, _ in FOLD_SEQUENCES[task.category])
         tree = evaluate._load_text(evaluate.FOLD_TREE.format(
             detect=evaluate.DETECT.format(detector="template"), folds=folds), "fold")
         t0 = time.monotonic()
@@ -105,19 +105,15 @@ def fold_state(tasks: str, index: int, speed: float, *, states: str, references:
         row["recovered"] = sum(len(i["recovered"]) for i in infos)
         if folded.status != "SUCCESS":
             row["fold_error"] = folded.reason or folded.status
-        measure_text = evaluate.MEASURE_TREE.format(target=json.dumps(TARGET), category=task.category)
+        measure = evaluate.MEASURE_TREE.format(target=json.dumps(TARGET), category=task.category)
+        measure = measure.replace('result: "{fold}"', f'result: "{{fold}}", speed: {speed}')
         for suffix in ("", "_base"):
-            if suffix:  # the slowest speed's reference in this process's cache, then measure again
-                base = make_backend("sim", backend_config(base_speed))
-                try:
-                    base.reset(task)
-                    settings = evaluate.reference_settings(base)
-                finally:
-                    base.close()
-                path = evaluate._reference_path(references, tasks, index, task.category, TARGET, settings)
-                remember(sim, Target.model_validate(TARGET).pose(), reference_key(task.category, REFERENCE_LIFT),
-                         np.load(path))
-            measured = evaluate._ran(runner.run(evaluate._load_text(measure_text, "measure"), sim, NullLog(),
+            if suffix:  # the base speed's reference under this speed's key, then measure again
+                path = evaluate._reference_path(references, tasks, index, task.category, TARGET,
+                                                evaluate.reference_settings(sim), base_speed)
+                remember(sim, Target.model_validate(TARGET).pose(),
+                         reference_key(task.category, REFERENCE_LIFT, speed), np.load(path))
+            measured = evaluate._ran(runner.run(evaluate._load_text(measure, "measure"), sim, NullLog(),
                                                 max_ticks=1000))
             if measured.status != "SUCCESS":
                 raise RuntimeError(measured.reason)
@@ -163,7 +159,7 @@ def main() -> int:
     jobs = [(tasks, i) for i in funnelled]
     for speed in speeds:
         for _ in evaluate._map(evaluate.store_reference_fold, jobs, args.workers, None,
-                               {"backend": backend_config(speed), "target": TARGET, "references": str(references)}):
+                               {"target": TARGET, "references": str(references), "speed": speed}):
             pass
         print(f"references at {speed} m/s ({time.monotonic() - t0:.0f} s)", flush=True)
 

@@ -71,11 +71,16 @@ class PickPlace:
 
 @dataclass(frozen=True)
 class DualPickPlace:
-    """Both arms at once (folding): ``left`` and ``right`` are (pick, place) pairs."""
+    """Both arms at once (folding): ``left`` and ``right`` are (pick, place) pairs.
+
+    ``speed``: the peak EE speed while holding the cloth (lift, carry, lower; m/s); None
+    is the backend's ``PlanConfig.carry_speed``. The fold skills set it (``FoldParams.speed``).
+    """
 
     left: tuple[Point, Point]
     right: tuple[Point, Point]
     lift: float = 0.15
+    speed: float | None = None
 
 
 @dataclass(frozen=True)

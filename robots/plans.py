@@ -32,8 +32,6 @@ class PlanConfig:
     Attributes:
         travel_speed: free moves with nothing grasped.
         carry_speed: moves while holding cloth (pick&place).
-        fold_carry_speed: the same in a dual-arm pick&place (the folds): its lift, carry
-            and lower are most of a fold's physics, run at 1/480 s (bench/fold_speed.py).
         lift_speed: fling lift.
         approach: height above a grasp point the arm comes down from.
         release_height: EE height above the place point at release (pick&place).
@@ -53,7 +51,6 @@ class PlanConfig:
 
     travel_speed: float = 0.6
     carry_speed: float = 0.2
-    fold_carry_speed: float = 0.2
     lift_speed: float = 0.6
     approach: float = 0.08
     release_height: float = 0.02
@@ -260,7 +257,7 @@ def plan_dual_pick_place(a: DualPickPlace, start, home, cfg: PlanConfig) -> Plan
     """Both arms pick and place at once (a fold)."""
     b = _Builder(start, cfg)
     _pick_and_place(b, {"left": (_p(a.left[0]), _p(a.left[1])), "right": (_p(a.right[0]), _p(a.right[1]))}, a.lift,
-                    cfg.fold_carry_speed)
+                    cfg.carry_speed if a.speed is None else a.speed)
     b.move(home, phase="home")
     return b.build(a)
 

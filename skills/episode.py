@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import partial
 from typing import Any, Literal
 
@@ -22,7 +23,7 @@ from funnels.perception.goal import canonical_from_goal
 from funnels.perception.reward import canonical_scale, mirrored_goal, rewards
 from funnels.robots.base import Pose2D
 from funnels.skills.canonicalize import Target
-from funnels.skills.fold import FOLD_SEQUENCES
+from funnels.skills.fold import FOLD_SEQUENCES, FOLD_SPEED
 
 FOLD_SUCCESS_THRESHOLD = 0.15
 """R_unf (normalised by sqrt(h*w)) under which a fold counts as a success. Chosen from
@@ -35,15 +36,18 @@ apart (docs/sim.md), so a paper-like 0.10 would fail good folds by noise alone."
 
 REFERENCE_LIFT = 0.12
 """The reference fold's lift: the fold skills' default (FoldParams.lift)."""
+REFERENCE_SPEED = FOLD_SPEED
+"""The reference fold's speed while holding the cloth: the fold skills' default."""
 
 
-def reference_key(garment: str, lift: float) -> tuple:
+def reference_key(garment: str, lift: float, speed: float = REFERENCE_SPEED) -> tuple:
     """The cache key of a reference fold (the prefetch, the stored files and the measure
     must all name it alike)."""
-    return (garment, lift)
+    return (garment, lift, speed)
 
 
-def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: float = REFERENCE_LIFT) -> np.ndarray:
+def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: float = REFERENCE_LIFT,
+                   speed: float = REFERENCE_SPEED) -> np.ndarray:
     """The ground-truth folded configuration: ``garment``'s fold sequence applied, by the
     simulator, to the canonical garment at ``target`` (kept per process, see
     :func:`funnels.robots.sim.reference.reference_configuration`).
@@ -57,10 +61,10 @@ def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: f
     # fold must find the reference this one settled on.
     for attempt in (lift, lift * 1.4, lift * 0.75):
         def step(o: Any, i: int, attempt: float = attempt) -> Any:
-            return plans[i](o.truth["keypoints"], attempt) if i < len(plans) else None
+            return replace(plans[i](o.truth["keypoints"], attempt), speed=speed) if i < len(plans) else None
 
         try:
-            return backend.reference_configuration(target, step, key=reference_key(garment, lift))
+            return backend.reference_configuration(target, step, key=reference_key(garment, lift, speed))
         except RuntimeError as exc:
             errors.append(f"lift {attempt:.2f}: {exc}")
     raise SkillError("the reference fold failed: " + "; ".join(errors))
@@ -100,6 +104,8 @@ class MeasureFoldParams(BaseModel):
     garment: Literal["shirt", "pants"] = Field("shirt", description="which fold sequence was applied")
     threshold: float = Field(FOLD_SUCCESS_THRESHOLD, gt=0, description="R_unf under which the fold succeeded")
     lift: float = Field(REFERENCE_LIFT, gt=0, description="lift of the reference fold (as the fold skills')")
+    speed: float = Field(REFERENCE_SPEED, gt=0, le=1.0, description="speed of the reference fold while holding the "
+                         "cloth (as the fold skills')")
     flipped_reference: bool = Field(True, description="a fold that lies flipped over is measured against the "
                                                       "reference fold turned over (false: its mirror only)")
     result: str = Output("{fold}", description="{success, r_unf, r_ca, threshold, flipped}")
@@ -128,8 +134,9 @@ class MeasureFold(FunnelsBehaviour):
         p: MeasureFoldParams = self.params  # type: ignore[assignment]
         try:  # the keys are reference_fold's own cache keys
             target = Target.model_validate(self.read("target")).pose()
-            self.backend.prefetch_reference(target, [reference_key(p.garment, p.lift)],
-                                            partial(reference_fold, target=target, garment=p.garment, lift=p.lift))
+            self.backend.prefetch_reference(target, [reference_key(p.garment, p.lift, p.speed)],
+                                            partial(reference_fold, target=target, garment=p.garment, lift=p.lift,
+                                                    speed=p.speed))
         except Exception:  # noqa: BLE001 - a speed-up only (target not known yet, no child): measured in place
             return
 
@@ -141,7 +148,7 @@ class MeasureFold(FunnelsBehaviour):
         if reference_fn is None or "vertices" not in truth:
             raise SkillError("fold success needs the simulator's reference fold; this backend has none")
         target = Target.model_validate(self.read("target")).pose()
-        reference = reference_fold(self.backend, target, p.garment, p.lift)
+        reference = reference_fold(self.backend, target, p.garment, p.lift, p.speed)
         canonical = canonical_from_goal(truth["goal_vertices"], Pose2D(*truth["goal_pose"]))
         scale = canonical_scale(canonical)
         verts = np.asarray(truth["vertices"])

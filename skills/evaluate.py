@@ -588,16 +588,17 @@ def _fold_order(r: FoldResult) -> tuple[int, int]:
 
 
 def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | None = None,
-                         target: dict[str, float] | None = None, references: str) -> int:
+                         target: dict[str, float] | None = None, references: str, speed: float | None = None) -> int:
     """Compute task ``index``'s reference folds in this (fresh) process and keep them in
-    ``references`` for the rows; a reference that blows up is left for the rows to report."""
+    ``references`` for the rows; a reference that blows up is left for the rows to report.
+    ``speed``: the folds' speed while holding the cloth (default: the fold skills')."""
     from funnels.robots.base import make_backend
     from funnels.robots.sim.tasks import load_tasks
 
     sim = make_backend("sim", backend or {})
     try:
         sim.reset(load_tasks(tasks)[index])
-        _task_references(sim, tasks, index, target or {"x": 0.0, "y": 0.0, "theta": 0.0}, references)
+        _task_references(sim, tasks, index, target or {"x": 0.0, "y": 0.0, "theta": 0.0}, references, speed)
     except Exception:  # noqa: BLE001 - the row that needs it reports the reason
         pass
     finally:
@@ -606,20 +607,21 @@ def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | No
 
 
 def _task_references(sim: Any, tasks: str, index: int, target: dict[str, float],
-                     references: str | None) -> np.ndarray:
+                     references: str | None, speed: float | None = None) -> np.ndarray:
     """Task ``index``'s reference fold in ``sim``'s cache, from ``references`` where stored
     there, else computed now (and stored)."""
     from funnels.robots.sim.reference import remember
     from funnels.skills.canonicalize import Target
-    from funnels.skills.episode import REFERENCE_LIFT, reference_fold, reference_key
+    from funnels.skills.episode import REFERENCE_LIFT, REFERENCE_SPEED, reference_fold, reference_key
 
+    speed = REFERENCE_SPEED if speed is None else speed
     category, pose = sim.task.category, Target.model_validate(target).pose()
     stored = None
     if references:
-        stored = _reference_path(references, tasks, index, category, target, reference_settings(sim))
+        stored = _reference_path(references, tasks, index, category, target, reference_settings(sim), speed)
         if stored.exists():
-            remember(sim, pose, reference_key(category, REFERENCE_LIFT), np.load(stored))
-    fold = reference_fold(sim, pose, category)
+            remember(sim, pose, reference_key(category, REFERENCE_LIFT, speed), np.load(stored))
+    fold = reference_fold(sim, pose, category, speed=speed)
     if stored is not None and not stored.exists():
         _save_reference(stored, fold)
     return fold
@@ -633,14 +635,14 @@ def reference_settings(sim: Any) -> dict[str, Any]:
 
 
 def _reference_path(references: str, tasks: str, index: int, category: str, target: dict[str, float],
-                    settings: dict[str, Any]) -> Path:
+                    settings: dict[str, Any], speed: float) -> Path:
     """Where task ``index``'s reference fold is kept: named by the task file's content (not
     its path, so a copy of the file elsewhere finds the same references), target, the
     backend's :func:`reference_settings` and the code that computes it (a code change
     makes new references, as in the user's store)."""
     from funnels.robots.sim.reference import code_version
 
-    tag = hashlib.sha1(json.dumps([task_digest(tasks), target, settings, code_version()], sort_keys=True,
+    tag = hashlib.sha1(json.dumps([task_digest(tasks), target, settings, speed, code_version()], sort_keys=True,
                                   default=repr).encode()).hexdigest()[:10]
     return Path(references) / f"{index:03d}_{category}_{tag}.npy"
 

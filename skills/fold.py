@@ -18,6 +18,8 @@ gripper descending on the table would need.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from typing import Any
 
 import cv2
@@ -32,10 +34,17 @@ from funnels.skills.measure import observed_mask
 from funnels.skills.motion import ActionSkill
 
 
+FOLD_SPEED = 0.2
+"""The folds' peak speed while holding the cloth (m/s); their lift, carry and lower are most
+of a fold's physics, which runs at 1/480 s (bench/fold_speed.py measures faster ones)."""
+
+
 class FoldParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     keypoints: dict[str, Any] = Input(description="from detect_keypoints: {'points': {name: [x, y, z]}, ...}")
     lift: float = Field(0.12, gt=0, le=0.5, description="lift height while carrying (m)")
+    speed: float = Field(FOLD_SPEED, gt=0, le=1.0, description="peak speed while holding the cloth: lift, carry, "
+                         "lower (m/s)")
     look_again: bool = Field(True, description="observe before acting and move each pick onto the cloth seen now "
                              "(false: act on the keypoints as detected)")
     inset: float = Field(0.01, ge=0, le=0.05, description="picks land at least this far inside the cloth's outline (m)")
@@ -178,8 +187,8 @@ def grasp_on_cloth(action: DualPickPlace, obs: Observation, *, inset: float, max
         point = obs.camera.pixel_to_table(snapped, obs.depth)[0]
         return (float(point[0]), float(point[1]), float(point[2]))
 
-    return DualPickPlace(left=(on_cloth("left", action.left[0]), action.left[1]),
-                         right=(on_cloth("right", action.right[0]), action.right[1]), lift=action.lift)
+    return replace(action, left=(on_cloth("left", action.left[0]), action.left[1]),
+                   right=(on_cloth("right", action.right[0]), action.right[1]))
 
 
 class FoldSkill(ActionSkill):
@@ -190,7 +199,7 @@ class FoldSkill(ActionSkill):
 
     def plan(self) -> DualPickPlace:
         p: FoldParams = self.params  # type: ignore[assignment]
-        action = self.plan_from(self.read("keypoints"), p.lift)
+        action = replace(self.plan_from(self.read("keypoints"), p.lift), speed=p.speed)
         if not p.look_again:
             return action
         return grasp_on_cloth(action, self.backend.observe(), inset=p.inset, max_shift=p.max_shift, who=self.name)

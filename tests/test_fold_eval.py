@@ -108,11 +108,12 @@ def test_reference_folds_are_found_by_task_file_content_not_path(tmp_path: Path)
     np.savez(tmp_path / "a" / "t.npz", vertices=np.zeros((4, 3)))
     np.savez_compressed(tmp_path / "b" / "t.npz", vertices=np.zeros((4, 3)))  # the same tasks, other bytes
     target = {"x": 0.0, "y": 0.0, "theta": 0.0}
-    here, there = (_reference_path("refs", str(tmp_path / f / "t.npz"), 3, "shirt", target, {}) for f in "ab")
+    here, there = (_reference_path("refs", str(tmp_path / f / "t.npz"), 3, "shirt", target, {}, 0.2) for f in "ab")
     assert here == there and here.name.startswith("003_shirt_")
     np.savez(tmp_path / "b" / "t.npz", vertices=np.ones((4, 3)))
-    assert _reference_path("refs", str(tmp_path / "b" / "t.npz"), 3, "shirt", target, {}) != here
-    assert _reference_path("refs", str(tmp_path / "a" / "t.npz"), 3, "shirt", {**target, "x": 0.1}, {}) != here
+    assert _reference_path("refs", str(tmp_path / "b" / "t.npz"), 3, "shirt", target, {}, 0.2) != here
+    assert _reference_path("refs", str(tmp_path / "a" / "t.npz"), 3, "shirt", {**target, "x": 0.1}, {}, 0.2) != here
+    assert _reference_path("refs", str(tmp_path / "a" / "t.npz"), 3, "shirt", target, {}, 0.4) != here  # fold speed
 
 
 def test_reference_folds_are_named_by_every_backend_setting() -> None:
@@ -157,7 +158,7 @@ def test_a_fold_lying_flipped_over_is_measured_against_the_reference_turned_over
         reference[front, 1] += 0.05
         asked = []
 
-        def fake_reference(backend, target, garment="shirt", lift=0.12):
+        def fake_reference(backend, target, garment="shirt", lift=0.12, speed=0.2):
             asked.append(garment)
             return reference.copy()
 
@@ -204,7 +205,7 @@ def test_the_funnel_row_runs_what_fold_shirt_runs() -> None:
     sub = yaml.safe_load((REPO / "trees/subtrees/funnel_keypoints.yaml").read_text())
     args = {k: v.get("default") for k, v in sub["args"].items()}
     retry = sub["root"]["retry"]
-    assert row["attempts"] == retry["attempts"]
+    assert retry["attempts"] == "{attempts}" and row["attempts"] == args["attempts"]
     funnel_row, detect_row = row["child"]["sequence"]
     funnel_sub, detect_sub = retry["child"]["sequence"]["children"]
     assert list(funnel_row) == list(funnel_sub) == ["canonicalize_align"]

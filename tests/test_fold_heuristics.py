@@ -21,12 +21,13 @@ SHIRT = {
 }
 
 
-def run(tmp_path: Path, node: str, keypoints: dict) -> tuple[runner.RunResult, NullBackend]:
+def run(tmp_path: Path, node: str, keypoints: dict, **params) -> tuple[runner.RunResult, NullBackend]:
     path = tmp_path / "t.yaml"
+    extra = "".join(f", {k}: {v}" for k, v in params.items())
     path.write_text(textwrap.dedent(f"""
         name: t
         root:
-          {node}: {{keypoints: "{{kp}}", look_again: false}}
+          {node}: {{keypoints: "{{kp}}", look_again: false{extra}}}
     """))
     built = load_tree(path, overrides={"kp": {"points": keypoints}})
     backend = NullBackend()
@@ -147,23 +148,28 @@ def test_picks_move_onto_the_cloth_seen_now_or_are_refused() -> None:
         grasp_on_cloth(action, obs, inset=0.01, max_shift=0.04, who="fold_half")
 
 
-def test_fold_carry_speed_sets_the_folds_held_phases_only() -> None:
-    """The folds' lift, carry and lower run at PlanConfig.fold_carry_speed (they are most of
-    a fold's physics); a one-arm pick&place keeps carry_speed."""
-    from funnels.robots.base import PickPlace
+def test_a_folds_speed_sets_its_held_phases_only(tmp_path: Path) -> None:
+    """A fold's lift, carry and lower run at the fold skill's ``speed`` (they are most of a
+    fold's physics); its free moves, and any pick&place without a speed of its own (the
+    expert's drags), keep the backend's speeds."""
+    from dataclasses import replace
+
     from funnels.robots.plans import PlanConfig, plan_action
 
     start = home = {"left": np.array([-0.3, 0.0, 0.3]), "right": np.array([0.3, 0.0, 0.3])}
-    fold = DualPickPlace(left=([-0.5, -0.2, 0.0], [-0.1, -0.3, 0.0]), right=([0.5, -0.2, 0.0], [0.1, -0.3, 0.0]))
-    drag = PickPlace(pick=[0.2, 0.1, 0.0], place=[0.2, -0.2, 0.0], arm="right")
 
     def phases(action, **cfg) -> dict[str, float]:
         plan = plan_action(action, start, home, PlanConfig(**cfg))
         return {name: t1 - t0 for t0, t1, name in plan.phases}
 
-    slow, fast = phases(fold, fold_carry_speed=0.2), phases(fold, fold_carry_speed=0.4)
+    result, backend = run(tmp_path, "fold_half", SHIRT)  # the default speed
+    fold = backend.actions[0]
+    assert result.status == "SUCCESS" and fold.speed == 0.2
+    result, backend = run(tmp_path, "fold_half", SHIRT, speed=0.4)
+    assert backend.actions[0].speed == 0.4
+    slow, fast = phases(fold), phases(backend.actions[0])
     for held in ("lift", "carry", "lower"):
         assert fast[held] == pytest.approx(slow[held] / 2)
     assert fast["approach"] == pytest.approx(slow["approach"])  # free moves: travel_speed
-    assert phases(drag, fold_carry_speed=0.4) == phases(drag, fold_carry_speed=0.2)
-    assert phases(drag, carry_speed=0.4)["carry"] == pytest.approx(phases(drag)["carry"] / 2)
+    drag = replace(fold, speed=None)
+    assert phases(drag, carry_speed=0.4)["carry"] == pytest.approx(fast["carry"])
