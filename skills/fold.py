@@ -34,9 +34,10 @@ from funnels.skills.measure import observed_mask
 from funnels.skills.motion import ActionSkill
 
 
-FOLD_SPEED = 0.2
-"""The folds' peak speed while holding the cloth (m/s); their lift, carry and lower are most
-of a fold's physics, which runs at 1/480 s (bench/fold_speed.py measures faster ones)."""
+FOLD_SPEED = 0.3
+"""The folds' peak speed while holding the cloth (m/s). Their lift, carry and lower are most
+of a fold's physics (at 1/480 s): on 13 funnelled hard shirts (bench/fold_speed.py) 0.3
+folded as many as 0.2 (12) in 0.71x the wall time; 0.4 blew one half fold up (11)."""
 
 
 class FoldParams(BaseModel):

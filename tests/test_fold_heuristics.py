@@ -11,7 +11,7 @@ import pytest
 from funnels.behaviours import runner
 from funnels.behaviours.loader import load_tree
 from funnels.robots.base import DualPickPlace, NullBackend
-from funnels.skills.fold import sleeve_fold_targets
+from funnels.skills.fold import FOLD_SPEED, sleeve_fold_targets
 
 # A canonical long-sleeve shirt (m, table frame, top towards +y), sleeves hanging down.
 SHIRT = {
@@ -164,12 +164,12 @@ def test_a_folds_speed_sets_its_held_phases_only(tmp_path: Path) -> None:
 
     result, backend = run(tmp_path, "fold_half", SHIRT)  # the default speed
     fold = backend.actions[0]
-    assert result.status == "SUCCESS" and fold.speed == 0.2
-    result, backend = run(tmp_path, "fold_half", SHIRT, speed=0.4)
-    assert backend.actions[0].speed == 0.4
+    assert result.status == "SUCCESS" and fold.speed == FOLD_SPEED
+    result, backend = run(tmp_path, "fold_half", SHIRT, speed=2 * FOLD_SPEED)
+    assert backend.actions[0].speed == 2 * FOLD_SPEED
     slow, fast = phases(fold), phases(backend.actions[0])
     for held in ("lift", "carry", "lower"):
         assert fast[held] == pytest.approx(slow[held] / 2)
     assert fast["approach"] == pytest.approx(slow["approach"])  # free moves: travel_speed
     drag = replace(fold, speed=None)
-    assert phases(drag, carry_speed=0.4)["carry"] == pytest.approx(fast["carry"])
+    assert phases(drag, carry_speed=2 * FOLD_SPEED)["carry"] == pytest.approx(fast["carry"])
