@@ -10,7 +10,7 @@ bench asks what a faster fold costs in fold quality, on folds that differ in not
 2. make each task's reference fold at every speed (each in a fresh process);
 3. fold every kept state at every speed, each in a fresh process (the world rebuilt
    with the cloth at rest, as before any fold), and measure it against the reference made
-   at its own speed (what ``measure_fold`` does) and against the slowest speed's reference.
+   at its own speed (what ``measure_fold`` does) and against the base (first) speed's.
 
     python bench/fold_speed.py [--n 16] [--speeds 0.2,0.3,0.4] [--workers 2] [--out runs/fold_speed]
 
@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -56,8 +57,10 @@ def funnel_state(tasks: str, index: int, *, out: str) -> int:
                                                      policy=json.dumps("expert"), detector="template", attempts=3)
         ran = evaluate._ran(runner.run(evaluate._load_text(text, "funnel"), sim, NullLog(), max_ticks=200_000))
         iou = measure(sim.observe(), Target.model_validate(TARGET).pose())["iou"]
-        np.savez(Path(out) / f"{index:03d}.npz", vertices=sim.world.vertices(), iou=iou,
-                 status=ran.status, reason=ran.reason or "", wall=time.monotonic() - t0)
+        tmp = Path(out) / f"{index:03d}.{os.getpid()}.npz"
+        np.savez(tmp, vertices=sim.world.vertices(), iou=iou, status=ran.status, reason=ran.reason or "",
+                 wall=time.monotonic() - t0)
+        os.replace(tmp, Path(out) / f"{index:03d}.npz")  # whole, or not at all (Ctrl-C)
     finally:
         sim.close()
     return index
@@ -124,7 +127,9 @@ def fold_state(tasks: str, index: int, speed: float, *, states: str, references:
         row["fold_error"] = row["fold_error"] or f"{type(exc).__name__}: {exc}"
     finally:
         sim.close()
-    Path(out).write_text(json.dumps(row))
+    tmp = Path(f"{out}.{os.getpid()}")
+    tmp.write_text(json.dumps(row))
+    os.replace(tmp, out)  # whole, or not at all (Ctrl-C)
     return row
 
 
@@ -142,7 +147,11 @@ def main() -> int:
         return 2
     from funnels.robots.sim.reference import code_version
 
-    speeds = [float(s) for s in args.speeds.split(",")]
+    try:
+        speeds = [float(s) for s in args.speeds.split(",")]
+    except ValueError:
+        print(f"--speeds expects comma-separated speeds in m/s, found {args.speeds!r}", file=sys.stderr)
+        return 2
     tasks = str(Path(args.tasks).resolve())
     out = Path(args.out) / code_version()[:10]  # another code version is another run
     states, references, folds = out / "states", out / "references", out / "folds"
