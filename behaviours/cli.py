@@ -113,6 +113,9 @@ def _parser() -> argparse.ArgumentParser:
                                                          "settings and code) and run only the others")
     e.add_argument("--images", action="store_true", help="also write each episode's final view and the "
                                                          "simulator's keypoints on it (OUT/images)")
+    e.add_argument("--config", type=Path, metavar="FILE", 
+                   help="sim backend settings (YAML, as `funnels run --config`) for every episode; part of "
+                        "the run's key, so --resume keeps runs with other settings apart")
     e.set_defaults(func=cmd_eval_funnel)
     f = esub.add_parser("fold", help="the folding table: fold success from the crumpled start, after flings, "
                                      "after the funnel")
@@ -137,6 +140,9 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--workers", type=int, default=2, help="parallel sim workers on Ray; 0: in this process")
     f.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
     f.add_argument("--images", action="store_true", help="also write before/after-fold camera images")
+    f.add_argument("--config", type=Path, metavar="FILE", 
+                   help="sim backend settings (YAML, as `funnels run --config`) for every episode; part of "
+                        "the run's key, so --resume keeps runs with other settings apart")
     f.add_argument("--out", type=Path, help="results folder (default runs/eval-fold-<time>), rewritten after "
                                             "every episode")
     f.add_argument("--resume", action="store_true", help="keep the folds already in --out (the same tasks, "
@@ -335,11 +341,12 @@ def cmd_eval_funnel(args: argparse.Namespace) -> int:
     start = time.monotonic()
     if args.resume and args.out is None:
         raise BadInput("--resume needs --out: the folder of the evaluation to go on with")
+    backend = {"category": args.category, **load_backend_config(args.config, "sim")}
     try:
         results = evaluate.evaluate_funnel(str(args.tasks), n=args.n, indices=args.only, workers=args.workers,
                                            ray_address=args.ray_address, out=out, resume=args.resume,
                                            policy=policy_spec(args.policy), primitives=args.primitives,
-                                           steps=args.steps, backend={"category": args.category},
+                                           steps=args.steps, backend=backend,
                                            images=str((out / "images").resolve()) if args.images else None)
     except ValueError as exc:  # --resume on a folder of another run, --only past the file's end
         raise BadInput(str(exc)) from None
@@ -375,8 +382,11 @@ def cmd_eval_fold(args: argparse.Namespace) -> int:
         raise BadInput("--resume needs --out: the folder of the evaluation to go on with")
     if args.until_iou is not None and not 0.0 < args.until_iou <= 1.0:
         raise BadInput(f"--until-iou: expected an IoU in (0, 1], got {args.until_iou}")
-    # Only when given, so the runs stored before the option existed still resume.
-    until = {} if args.until_iou is None else {"stop_iou": args.until_iou}
+    # Only when given, so the runs stored before these options existed still resume.
+    given = {} if args.until_iou is None else {"stop_iou": args.until_iou}
+    config = load_backend_config(args.config, "sim")
+    if config:
+        given["backend"] = config
     out = args.out or Path("runs") / f"eval-fold-{time.strftime('%Y%m%d-%H%M%S')}"
     start = time.monotonic()
     try:
@@ -384,7 +394,7 @@ def cmd_eval_fold(args: argparse.Namespace) -> int:
                                          ray_address=args.ray_address, starts=starts, policy=policy_spec(args.policy),
                                          steps=args.steps, fling_steps=args.fling_steps,
                                          funnel_attempts=args.funnel_attempts, detector=args.detector, out=out,
-                                         **until,
+                                         **given,
                                          resume=args.resume,
                                          images=str((out / "images").resolve()) if args.images else None,
                                          references=str((out / "references").resolve()))

@@ -327,3 +327,35 @@ def test_a_fold_table_stopped_half_way_goes_on_where_it_stopped(tmp_path: Path, 
     assert len(evaluate.evaluate_fold(tasks, **fold, resume=True)) == 6 and ran == []
     with pytest.raises(ValueError, match="unfinished run at another code version"):
         evaluate.evaluate_fold(tasks, **{**fold, "starts": ("fling",)}, resume=True)
+
+
+def test_eval_config_reaches_every_episode_and_a_bad_one_names_its_line(tmp_path: Path, capsys,
+                                                                        monkeypatch) -> None:
+    """`funnels eval fold|funnel --config FILE`: the sim settings every episode (and the
+    run's key) gets; a setting the sim does not have is bad input at its line, before
+    anything runs."""
+    import json
+
+    from funnels.robots.sim.tasks import make_task, save_tasks
+    from funnels.skills import evaluate
+
+    tasks = tmp_path / "t.npz"
+    save_tasks([make_task("shirt", "canonical", 0, 0)], tasks)
+    good, bad = tmp_path / "fine.yaml", tmp_path / "typo.yaml"
+    good.write_text("pick_place_substeps: 1\nplans: {carry_speed: 0.3}\n")
+    bad.write_text("pick_place_substeps: 1\npick_place_substep: 2\n")
+    asked = []
+    monkeypatch.setattr(evaluate, "evaluate_fold", lambda tasks, **kw: asked.append(kw) or [])
+    monkeypatch.setattr(evaluate, "evaluate_funnel", lambda tasks, **kw: asked.append(kw) or [])
+    for command in ("fold", "funnel"):
+        assert main(["eval", command, "--tasks", str(tasks), "--config", str(bad), "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "typo.yaml:2" in err and "pick_place_substep" in err and "did you mean 'pick_place_substeps'" in err
+        main(["eval", command, "--tasks", str(tasks), "--config", str(good), "--out", str(tmp_path / command)])
+    assert len(asked) == 2  # the bad files ran nothing
+    fold, funnel = asked
+    assert fold["backend"] == {"pick_place_substeps": 1, "plans": {"carry_speed": 0.3}}
+    assert funnel["backend"] == {"category": "shirt", "pick_place_substeps": 1, "plans": {"carry_speed": 0.3}}
+    # The settings are part of the run's key: a run with other settings does not resume it.
+    assert evaluate.run_key(str(tasks), fold) != evaluate.run_key(str(tasks), {**fold, "backend": {}})
+    assert json.dumps(evaluate.run_key(str(tasks), fold))  # stored as JSON in OUT/run.json

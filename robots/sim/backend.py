@@ -61,8 +61,10 @@ class SimBackend:
         plan_sample: seconds between IK samples when checking a plan.
         grasp_radius / grasp_fallback: anchor vertices within this of a grasp point /
             else the nearest one within the fallback (m).
-        pick_place_substeps: physics steps per world time step while a pick&place (folds
-            included) runs: four-layer folds blew up at 1/240 s where 1/480 s held.
+        pick_place_substeps: physics steps per world time step while a one-arm pick&place
+            runs (the funnel's corrections).
+        dual_pick_place_substeps: the same for a two-arm pick&place (the folds, the
+            expert's drags): four-layer folds blew up at 1/240 s where 1/480 s held.
         rest_before_pick_place: before a pick&place (folds included) starts, rebuild the
             world with the cloth where it lies, at rest (zero velocities, a fresh physics
             client): what a real shirt does between two actions, where the sim's
@@ -88,6 +90,7 @@ class SimBackend:
         grasp_radius: float = 0.01,
         grasp_fallback: float = 0.04,
         pick_place_substeps: int = 2,
+        dual_pick_place_substeps: int = 2,
         rest_before_pick_place: bool = True,
         world: WorldConfig | dict | None = None,
         kinematics: KinematicsConfig | dict | None = None,
@@ -114,9 +117,12 @@ class SimBackend:
         self.plan_sample = plan_sample
         self.grasp_radius = grasp_radius
         self.grasp_fallback = grasp_fallback
-        if pick_place_substeps < 1:
-            raise ValueError(f"pick_place_substeps must be >= 1, not {pick_place_substeps}")
+        for name, value in (("pick_place_substeps", pick_place_substeps),
+                            ("dual_pick_place_substeps", dual_pick_place_substeps)):
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, not {value}")
         self.pick_place_substeps = pick_place_substeps
+        self.dual_pick_place_substeps = dual_pick_place_substeps
         self.rest_before_pick_place = rest_before_pick_place
         self.world = SimWorld(_cfg(WorldConfig, world))
         self.kin = DualArm(_cfg(KinematicsConfig, kinematics))
@@ -318,7 +324,9 @@ class SimBackend:
 
     def substeps_for(self, action: Action) -> int:
         """Physics steps per world time step for ``action`` (see ``pick_place_substeps``)."""
-        return self.pick_place_substeps if isinstance(action, (PickPlace, DualPickPlace)) else 1
+        if isinstance(action, DualPickPlace):
+            return self.dual_pick_place_substeps
+        return self.pick_place_substeps if isinstance(action, PickPlace) else 1
 
     def load_task(self, path: str, index: int = 0) -> Task:
         """Task ``index`` of a task file (``funnels tasks generate``)."""
