@@ -122,7 +122,7 @@ def test_reference_folds_are_named_by_every_backend_setting() -> None:
     from funnels.robots.sim.backend import SimBackend
     from funnels.skills.evaluate import reference_settings
 
-    backends = [SimBackend(), SimBackend(pick_place_substeps=2, seed=5), SimBackend(rest_before_pick_place=False)]
+    backends = [SimBackend(), SimBackend(pick_place_substeps=1, seed=5), SimBackend(rest_before_pick_place=False)]
     try:
         plain, explicit, other = (reference_settings(b) for b in backends)
     finally:

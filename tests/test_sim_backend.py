@@ -438,9 +438,9 @@ def test_blow_up_after_the_release_is_undone_and_the_motion_goes_on(small_backen
         backend.fault_limits.recoveries_after_release = kept
 
 
-def test_pick_place_steps_physics_at_the_finer_time_step(small_backend, monkeypatch) -> None:
-    """Folds run at time_step / pick_place_substeps (four-layer folds blew up at 1/240 s);
-    other motions at the world's time step."""
+def test_folds_step_physics_at_the_finer_time_step(small_backend, monkeypatch) -> None:
+    """Two-arm pick&places (the folds) run at time_step / dual_pick_place_substeps (four-layer
+    folds blew up at 1/240 s); one-arm pick&places and flings at the world's time step."""
     import pybullet
 
     backend, task = small_backend
@@ -449,7 +449,10 @@ def test_pick_place_steps_physics_at_the_finer_time_step(small_backend, monkeypa
     monkeypatch.setattr(pybullet, "stepSimulation", lambda **kw: (calls.append(1), real(**kw))[1])
     backend.reset(task)
     kp = backend.observe().truth["keypoints"]
-    for action, substeps in ((short_fold(backend), 2),
+    one_arm = short_fold(backend)
+    two_arms = DualPickPlace(left=(one_arm.pick, one_arm.place), right=(tuple(kp["right_waist"]),
+                             (kp["right_waist"][0] - 0.05, kp["right_waist"][1], 0.0)), lift=0.05)
+    for action, substeps in ((two_arms, 2), (one_arm, 1),
                              (Fling(left=tuple(kp["left_shoulder"]), right=tuple(kp["right_shoulder"]),
                                     direction=(0.0, -1.0), place=(0.0, 0.15)), 1)):
         calls.clear()
@@ -459,6 +462,8 @@ def test_pick_place_steps_physics_at_the_finer_time_step(small_backend, monkeypa
         assert len(calls) == substeps * backend.last_motion_info["physics_steps"] > 0
     with pytest.raises(ValueError, match="pick_place_substeps"):
         SimBackend(pick_place_substeps=0)
+    with pytest.raises(ValueError, match="dual_pick_place_substeps"):
+        SimBackend(dual_pick_place_substeps=0)
 
 
 def _settle_only(sim: SimBackend) -> None:

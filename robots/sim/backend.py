@@ -62,7 +62,8 @@ class SimBackend:
         grasp_radius / grasp_fallback: anchor vertices within this of a grasp point /
             else the nearest one within the fallback (m).
         pick_place_substeps: physics steps per world time step while a one-arm pick&place
-            runs (the funnel's corrections).
+            runs (the funnel's corrections): 1, as flings; at 2 the expert's funnel on 10
+            hard shirts ended no better (IoU 0.730 against 0.749) in 1.27x the wall time.
         dual_pick_place_substeps: the same for a two-arm pick&place (the folds, the
             expert's drags): four-layer folds blew up at 1/240 s where 1/480 s held.
         rest_before_pick_place: before a pick&place (folds included) starts, rebuild the
@@ -89,7 +90,7 @@ class SimBackend:
         plan_sample: float = 0.05,
         grasp_radius: float = 0.01,
         grasp_fallback: float = 0.04,
-        pick_place_substeps: int = 2,
+        pick_place_substeps: int = 1,
         dual_pick_place_substeps: int = 2,
         rest_before_pick_place: bool = True,
         world: WorldConfig | dict | None = None,
