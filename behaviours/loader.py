@@ -60,6 +60,7 @@ class _Scope:
     # This file's args with a literal value in this instance (given, or the default): a
     # parameter fixed when the tree is built (retry.attempts) may take one as "{arg}".
     literals: dict[str, Any] = field(default_factory=dict)
+    literal_at: dict[str, tuple[str, YNode]] = field(default_factory=dict)  # arg -> (file, YNode) of its literal
     args: set[str] = field(default_factory=set)  # every arg the file declares
     remapped_at: dict[str, tuple[str, Any]] = field(default_factory=dict)  # arg -> (file, YNode) of the remap
 
@@ -364,6 +365,7 @@ class _Loader:
                 sub_scope.remapped_at[arg] = (display, at)
             else:
                 self.initial[sub_scope.resolve(arg)] = sub_scope.literals[arg] = value
+                sub_scope.literal_at[arg] = (display, at)
                 preset[arg] = value
         for arg, spec_arg in (declared or {}).items():
             if arg in spec.args:
@@ -372,6 +374,7 @@ class _Loader:
                 self.error(display, body, f"subtree '{spec.file}' needs argument '{arg}'")
                 continue
             self.initial[sub_scope.resolve(arg)] = sub_scope.literals[arg] = spec_arg.get("default")
+            sub_scope.literal_at[arg] = (sub_display, _default_node(doc, arg))
             preset[arg] = spec_arg.get("default")
         if len(self.errors) > errors_before:
             return None
@@ -398,7 +401,15 @@ class _Loader:
                 continue
             arg = m.group(1)
             if arg in scope.literals:
-                filled[field_name] = _node_of(scope.literals[arg], node.line, node.column)
+                value = scope.literals[arg]
+                # A bad value is fixed where it was given (the caller's args, or the
+                # default in this file's args), not at the "{arg}" that uses it.
+                if problem := _field_problem(node_type, field_name, value):
+                    where_file, at = scope.literal_at[arg]
+                    self.error(where_file, at, f"argument '{arg}' sets '{node_type.name}.{field_name}' ({display}:"
+                                               f"{node.line}), which expects {problem}, found {_show(value)}")
+                    return None
+                filled[field_name] = _node_of(value, node.line, node.column)
                 continue
             if arg in scope.remapped_at:  # the caller's line: that is where the fix goes
                 where_file, at = scope.remapped_at[arg]
@@ -535,6 +546,23 @@ class _Loader:
             return
         line, col = at.key_marks.get(key, (at.line, at.column)) if key else (at.line, at.column)
         self.errors.append(Diagnostic(display, line, col, message))
+
+
+def _field_problem(node_type: NodeType, field_name: str, value: Any) -> str | None:
+    """What ``field_name`` of ``node_type`` expects, when ``value`` is not that; else None."""
+    try:
+        node_type.validator.model_validate({field_name: value})
+    except ValidationError as exc:
+        for err in exc.errors():
+            if err["loc"][:1] == (field_name,):
+                return _expected(err)
+    return None
+
+
+def _default_node(doc: YNode, arg: str) -> YNode:
+    """The YNode of ``arg``'s default in a subtree file's ``args`` (the arg's own, if none)."""
+    spec = doc.value["args"].value[arg]
+    return spec.value.get("default", spec) if isinstance(spec.value, dict) else spec
 
 
 def _node_of(value: Any, line: int, column: int) -> YNode:
