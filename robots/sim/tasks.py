@@ -307,7 +307,7 @@ def generate_tasks(
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix_str(f"instance {inst}")
-            except (BlowUp, RuntimeError) as exc:
+            except RuntimeError as exc:  # BlowUp, or a mesh pybullet loaded wrong (world.py)
                 skipped.append(f"instance {inst}: {exc}")
                 warnings.warn(f"{category} instance {inst} skipped: {exc}", stacklevel=2)
     finally:
