@@ -239,7 +239,9 @@ def test_a_pick_place_starts_from_the_cloth_at_rest(backend: SimBackend, canonic
 
 def test_expert_flings_only_what_the_arms_can_do(backend: SimBackend) -> None:
     """A crumpled shirt pushed 40 cm to the right: the aligned fling's left grasp is out of
-    the left arm's reach. With the backend's dry run, the expert drags it back first."""
+    the left arm's reach. With the backend's dry run, the expert offers only what it
+    accepts, and when no fling is doable it drags the shirt back first (the crumple, made
+    by physics, depends on what ran before in the process: some push leaves a fling doable)."""
     from funnels.skills.policies.expert import ExpertPolicy
 
     backend.reset(make_task("shirt", "hard", 100, 0, world=backend.world, gen=CHEAP))
@@ -248,8 +250,11 @@ def test_expert_flings_only_what_the_arms_can_do(backend: SimBackend) -> None:
     obs = backend.observe()
     blind = ExpertPolicy().act(obs, Pose2D())
     assert isinstance(blind, Fling) and "cannot reach" in backend.check(blind)
+    offered = ExpertPolicy().act(obs, Pose2D(), feasible=backend.check)
+    assert backend.check(offered) is None and offered != blind
     expert = ExpertPolicy()
-    action = expert.act(obs, Pose2D(), feasible=backend.check)
+    no_fling = lambda a: "cannot reach" if isinstance(a, Fling) else backend.check(a)  # noqa: E731
+    action = expert.act(obs, Pose2D(), feasible=no_fling)
     assert isinstance(action, PickPlace) and expert.last_info["why"] == "recentre"
     assert backend.check(action) is None
     assert action.place[0] < action.pick[0] - 0.2  # towards the target at the centre

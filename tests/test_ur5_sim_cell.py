@@ -88,7 +88,19 @@ def test_cloth_off_the_table_in_the_cell_puts_it_back_where_the_action_found_it(
 
 def test_fold_shirt_tree_runs_through_the_ur5_backend_on_simulated_arms(tmp_path: Path) -> None:
     """Every node of trees/fold_shirt.yaml runs through the UR5 backend (a canonical start,
-    so the funnel converges at once and the test stays short)."""
+    so the funnel converges at once and the test stays short). In a fresh process:
+    pybullet's results depend on what ran before in one, and this fold, which holds
+    alone, blew up after the other tests of its worker once their pick&places changed."""
+    import subprocess
+    import sys
+
+    code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+            f"import test_ur5_sim_cell as t; t.fold_shirt_through_the_cell(t.Path({str(tmp_path)!r}))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def fold_shirt_through_the_cell(tmp_path: Path) -> None:
     sim = SimBackend(kind="canonical", seed=1, vertex_budget=240)
     cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
     py_trees.blackboard.Blackboard.storage.pop("/fold", None)  # no result left by another test
