@@ -46,6 +46,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_INTERRUPTED
 
 
+EVAL_CONFIG_HELP = ("sim backend settings (YAML, as `funnels run --config`) for every episode; part of the "
+                    "run's key, so --resume keeps runs with other settings apart")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="funnels", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="print tracebacks of internal errors")
@@ -113,9 +117,7 @@ def _parser() -> argparse.ArgumentParser:
                                                          "settings and code) and run only the others")
     e.add_argument("--images", action="store_true", help="also write each episode's final view and the "
                                                          "simulator's keypoints on it (OUT/images)")
-    e.add_argument("--config", type=Path, metavar="FILE", 
-                   help="sim backend settings (YAML, as `funnels run --config`) for every episode; part of "
-                        "the run's key, so --resume keeps runs with other settings apart")
+    e.add_argument("--config", type=Path, metavar="FILE", help=EVAL_CONFIG_HELP)
     e.set_defaults(func=cmd_eval_funnel)
     f = esub.add_parser("fold", help="the folding table: fold success from the crumpled start, after flings, "
                                      "after the funnel")
@@ -140,9 +142,7 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--workers", type=int, default=2, help="parallel sim workers on Ray; 0: in this process")
     f.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
     f.add_argument("--images", action="store_true", help="also write before/after-fold camera images")
-    f.add_argument("--config", type=Path, metavar="FILE", 
-                   help="sim backend settings (YAML, as `funnels run --config`) for every episode; part of "
-                        "the run's key, so --resume keeps runs with other settings apart")
+    f.add_argument("--config", type=Path, metavar="FILE", help=EVAL_CONFIG_HELP)
     f.add_argument("--out", type=Path, help="results folder (default runs/eval-fold-<time>), rewritten after "
                                             "every episode")
     f.add_argument("--resume", action="store_true", help="keep the folds already in --out (the same tasks, "
