@@ -20,10 +20,10 @@ root:
       - subtree:
           name: funnel_left
           file: subtrees/funnel.yaml
-          args: {target: "{left_on_board}", until: {iou: 0.75}, attempts: 3, metrics: "{funnel_left}"}
+          args: {target: "{left_on_board}", until: {iou: 0.75}, metrics: "{funnel_left}"}
       - iron_side: {side: left, result: "{ironed}"}
       - subtree:
           name: funnel_right
           file: subtrees/funnel.yaml
-          args: {target: "{right_on_board}", until: {iou: 0.75}, attempts: 3, metrics: "{funnel_right}"}
+          args: {target: "{right_on_board}", until: {iou: 0.75}, metrics: "{funnel_right}"}
       - iron_side: {side: right, result: "{ironed}"}
