@@ -225,6 +225,9 @@ def plan_action(
     raise TypeError(f"no plan for action {action!r}")
 
 
+PICK_PLACE_PHASES = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat", "home")
+
+
 def _pick_and_place(b: _Builder, moves: dict[str, tuple[np.ndarray, np.ndarray]], lift: float,
                     carry_speed: float) -> None:
     cfg = b.cfg

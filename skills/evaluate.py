@@ -73,13 +73,13 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
     text = FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until, steps=steps,
                               policy=json.dumps(policy), primitives=primitives)
     start = time.monotonic()
-    built = _load_text(text, "episode")
+    built = tree_from_text(text, "episode")
     sim = make_backend("sim", backend or {})
     try:
         run = runner.run(built, sim, NullLog(), max_ticks=200_000)
         history = list((py_trees.blackboard.Blackboard.storage.get("/funnel") or {}).get("history", []))
         if images:
-            _save_final_view(Path(images), index, sim.observe(), history[-1] if history else {})
+            save_final_view(Path(images), index, sim.observe(), history[-1] if history else {})
     except Exception as exc:  # one broken episode must not end the evaluation
         return EpisodeResult(index, [], time.monotonic() - start, error=f"{type(exc).__name__}: {exc}")
     finally:
@@ -90,7 +90,7 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
     return EpisodeResult(index, history, time.monotonic() - start, ended=run.reason if early else "")
 
 
-def _save_final_view(folder: Path, index: int, obs: Any, metrics: dict[str, Any]) -> None:
+def save_final_view(folder: Path, index: int, obs: Any, metrics: dict[str, Any]) -> None:
     """``NNN_final.png``, ``NNN_final_depth.npy`` and ``NNN_final_keypoints.json`` (the
     simulator's keypoints, unchecked: a garment left crumpled has implausible ones, and the
     final metrics)."""
@@ -133,7 +133,7 @@ def evaluate_funnel(tasks: str, *, n: int | None = None, workers: int = 2, ray_a
     bar = _bar(progress, len(indices) - len(done))
     path = str(Path(tasks).resolve())
     jobs = [(path, i) for i in indices if i not in done]
-    for result in _map(run_funnel_episode, jobs, workers, ray_address, for_workers(episode)):
+    for result in map_jobs(run_funnel_episode, jobs, workers, ray_address, for_workers(episode)):
         results.append(result)
         _tick(bar, result)
         if out is not None:
@@ -442,16 +442,16 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     result = FoldResult(index, start)
     sim = make_backend("sim", backend)
     try:
-        trees = {name: _load_text(text, name) for name, text in texts.items()}
+        trees = {name: tree_from_text(text, name) for name, text in texts.items()}
         sim.reset(task)
-        reference = _task_references(sim, tasks, index, target, references)
+        reference = task_references(sim, tasks, index, target, references)
         if images:  # the reference fold, as the camera would see it (the row resets the garment)
             sim.world.set_vertices(reference)
             _save_image(Path(images) / f"{index:03d}_reference.png", sim.observe().rgb)
         started = sim.start
         sim.start = lambda action: (setattr(result, "steps", result.steps + 1), started(action))[1]
         try:  # count the unfolding actions
-            unfolded = _ran(runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(),
+            unfolded = unless_interrupted(runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(),
                                        max_ticks=200_000))
         finally:
             sim.start = started
@@ -462,15 +462,15 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
             result.fold_error = unfolded.reason  # no keypoints after every attempt: the tree stops here
         else:
             keypoints = py_trees.blackboard.Blackboard.storage.get("/keypoints") if funnel_row else None
-            fold_tree = _load_text(fold_text, "fold", overrides={"keypoints": keypoints} if funnel_row else None)
-            folded = _ran(runner.run(fold_tree, sim, NullLog(), max_ticks=200_000))
+            fold_tree = tree_from_text(fold_text, "fold", overrides={"keypoints": keypoints} if funnel_row else None)
+            folded = unless_interrupted(runner.run(fold_tree, sim, NullLog(), max_ticks=200_000))
             used = py_trees.blackboard.Blackboard.storage.get("/keypoints")  # before the next tree clears it
             if folded.status != "SUCCESS":
                 result.fold_error = folded.reason
             else:  # the last motion was the last fold's
                 placed = (getattr(sim, "last_motion_info", None) or {}).get("place_error") or {}
                 result.place_error = max(placed.values(), default=math.nan)
-        measured = _ran(runner.run(trees["measure"], sim, NullLog(), max_ticks=1000))
+        measured = unless_interrupted(runner.run(trees["measure"], sim, NullLog(), max_ticks=1000))
         if measured.status != "SUCCESS":
             raise RuntimeError(measured.reason)
         fold = py_trees.blackboard.Blackboard.storage["/fold"]
@@ -479,7 +479,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         if images:
             # The simulator's keypoints only of a view the folds started from: a funnel that
             # never converged is not a funnelled view to score a detector on.
-            _save_images(Path(images), result, before.rgb, sim.observe().rgb, used, before.depth,
+            save_fold_images(Path(images), result, before.rgb, sim.observe().rgb, used, before.depth,
                          truth=before if used is not None else None)
     except Exception as exc:  # one broken episode must not end the evaluation
         result.error = f"{type(exc).__name__}: {exc}"
@@ -489,7 +489,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     return result
 
 
-def _load_text(text: str, name: str, overrides: dict[str, Any] | None = None) -> Any:
+def tree_from_text(text: str, name: str, overrides: dict[str, Any] | None = None) -> Any:
     """A tree from YAML text (the loader reads files: its errors name a file and line)."""
     from funnels.behaviours.loader import load_tree
 
@@ -499,14 +499,14 @@ def _load_text(text: str, name: str, overrides: dict[str, Any] | None = None) ->
         return load_tree(path, overrides=overrides)
 
 
-def _ran(result: Any) -> Any:
+def unless_interrupted(result: Any) -> Any:
     """The runner catches Ctrl-C and reports it; here it must end the evaluation."""
     if result.status == "INTERRUPTED":
         raise KeyboardInterrupt
     return result
 
 
-def _save_images(folder: Path, r: FoldResult, before: np.ndarray, after: np.ndarray,
+def save_fold_images(folder: Path, r: FoldResult, before: np.ndarray, after: np.ndarray,
                  keypoints: dict[str, Any] | None = None, depth: np.ndarray | None = None,
                  truth: Any = None) -> None:
     """Before and after the fold, and the keypoints the fold used drawn on the before image
@@ -565,14 +565,14 @@ def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = F
         # starts run beside it (one made first in the episode's own process is another history).
         keep = {k: episode[k] for k in ("backend", "target", "references") if k in episode}
         refs = _bar(progress, len(pending), "funnels eval", "reference fold")
-        for i in _map(store_reference_fold, [(path, i) for i in pending], workers, ray_address, keep):
+        for i in map_jobs(store_reference_fold, [(path, i) for i in pending], workers, ray_address, keep):
             if refs is not None:
                 refs.update(1)
                 refs.set_postfix_str(f"task {i}")
         if refs is not None:
             refs.close()
     bar = _bar(progress, len(jobs)) if jobs else None
-    for result in _map(run_fold_episode, jobs, workers, ray_address, for_workers(episode)):
+    for result in map_jobs(run_fold_episode, jobs, workers, ray_address, for_workers(episode)):
         results.append(result)
         _tick_fold(bar, result)
         if out is not None:
@@ -598,7 +598,7 @@ def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | No
     sim = make_backend("sim", backend or {})
     try:
         sim.reset(load_tasks(tasks)[index])
-        _task_references(sim, tasks, index, target or {"x": 0.0, "y": 0.0, "theta": 0.0}, references, speed)
+        task_references(sim, tasks, index, target or {"x": 0.0, "y": 0.0, "theta": 0.0}, references, speed)
     except Exception:  # noqa: BLE001 - the row that needs it reports the reason
         pass
     finally:
@@ -606,7 +606,7 @@ def store_reference_fold(tasks: str, index: int, *, backend: dict[str, Any] | No
     return index
 
 
-def _task_references(sim: Any, tasks: str, index: int, target: dict[str, float],
+def task_references(sim: Any, tasks: str, index: int, target: dict[str, float],
                      references: str | None, speed: float | None = None) -> np.ndarray:
     """Task ``index``'s reference fold in ``sim``'s cache, from ``references`` where stored
     there, else computed now (and stored)."""
@@ -618,7 +618,7 @@ def _task_references(sim: Any, tasks: str, index: int, target: dict[str, float],
     category, pose = sim.task.category, Target.model_validate(target).pose()
     stored = None
     if references:
-        stored = _reference_path(references, tasks, index, category, target, reference_settings(sim), speed)
+        stored = reference_path(references, tasks, index, category, target, reference_settings(sim), speed)
         if stored.exists():
             remember(sim, pose, reference_key(category, REFERENCE_LIFT, speed), np.load(stored))
     fold = reference_fold(sim, pose, category, speed=speed)
@@ -634,7 +634,7 @@ def reference_settings(sim: Any) -> dict[str, Any]:
     return {k: v for k, v in sim.config_kwargs().items() if k != "seed"}
 
 
-def _reference_path(references: str, tasks: str, index: int, category: str, target: dict[str, float],
+def reference_path(references: str, tasks: str, index: int, category: str, target: dict[str, float],
                     settings: dict[str, Any], speed: float) -> Path:
     """Where task ``index``'s reference fold is kept: named by the task file's content (not
     its path, so a copy of the file elsewhere finds the same references), target, the
@@ -666,7 +666,7 @@ def init_ray(workers: int, ray_address: str | None) -> Any:
     return ray
 
 
-def _map(fn: Any, jobs: list[tuple], workers: int, ray_address: str | None, kwargs: dict[str, Any]) -> Any:
+def map_jobs(fn: Any, jobs: list[tuple], workers: int, ray_address: str | None, kwargs: dict[str, Any]) -> Any:
     """``fn(*job, **kwargs)`` for each job, as they finish: here, or on Ray with a fresh
     worker process per job (pybullet's results depend on what ran before in a process;
     a fresh one makes each episode reproducible on its own)."""

@@ -55,17 +55,17 @@ def test_the_table_images_show_the_keypoints_each_fold_was_planned_from(tmp_path
     import cv2
     import numpy as np
 
-    from funnels.skills.evaluate import _save_images
+    from funnels.skills.evaluate import save_fold_images
 
     before, after = np.full((64, 64, 3), 80, np.uint8), np.full((64, 64, 3), 90, np.uint8)
     keypoints = {"pixels": {"left_sleeve": [20.0, 30.0]}, "detector": "template"}
-    _save_images(tmp_path, FoldResult(3, "funnel"), before, after, keypoints, np.full((64, 64), 1.2))
+    save_fold_images(tmp_path, FoldResult(3, "funnel"), before, after, keypoints, np.full((64, 64), 1.2))
     assert json.loads((tmp_path / "003_funnel_keypoints.json").read_text()) == keypoints
     assert np.load(tmp_path / "003_funnel_before_depth.npy").shape == (64, 64)
     marked = cv2.imread(str(tmp_path / "003_funnel_keypoints.png"))
     assert (marked[30, 20] != 80).any() and (marked[5, 60] == 80).all()  # a dot at (col 20, row 30) only
     assert (cv2.imread(str(tmp_path / "003_funnel_before.png")) == 80).all()
-    _save_images(tmp_path, FoldResult(4, "crumpled"), before, after, None)  # detection failed: no keypoints
+    save_fold_images(tmp_path, FoldResult(4, "crumpled"), before, after, None)  # detection failed: no keypoints
     assert sorted(p.name for p in tmp_path.glob("004_*")) == ["004_crumpled_after.png", "004_crumpled_before.png"]
 
 
@@ -77,7 +77,7 @@ def test_a_fold_tables_views_keep_the_true_keypoints_for_keypoint_funnelled(tmp_
 
     from funnels.robots.base import Observation
     from funnels.robots.sim.camera import CameraConfig, make_camera
-    from funnels.skills.evaluate import _save_images
+    from funnels.skills.evaluate import save_fold_images
 
     camera = make_camera(CameraConfig(), 64)
     before = Observation(np.full((64, 64, 3), 80, np.uint8), np.full((64, 64), 1.2, np.float32), camera, 0.0,
@@ -85,8 +85,8 @@ def test_a_fold_tables_views_keep_the_true_keypoints_for_keypoint_funnelled(tmp_
     learned = {"points": {"left_sleeve": [0.3, 0.0, 0.0]}, "pixels": {"left_sleeve": [5.0, 5.0]}, "detector": "learned"}
     images = tmp_path / "images"
     images.mkdir()
-    _save_images(images, FoldResult(3, "funnel", iou=0.8), before.rgb, before.rgb, learned, before.depth, truth=before)
-    _save_images(images, FoldResult(4, "funnel"), before.rgb, before.rgb, learned, before.depth)  # not funnelled
+    save_fold_images(images, FoldResult(3, "funnel", iou=0.8), before.rgb, before.rgb, learned, before.depth, truth=before)
+    save_fold_images(images, FoldResult(4, "funnel"), before.rgb, before.rgb, learned, before.depth)  # not funnelled
     write_fold_results([FoldResult(3, "funnel", success=True), FoldResult(4, "funnel")], tmp_path)
 
     spec = importlib.util.spec_from_file_location("keypoint_funnelled", REPO / "bench" / "keypoint_funnelled.py")
@@ -96,24 +96,24 @@ def test_a_fold_tables_views_keep_the_true_keypoints_for_keypoint_funnelled(tmp_
     assert (task, ok) == (3, True) and np.array_equal(seen.depth, before.depth)
     assert {n: list(p) for n, p in truth.items()} == {"left_sleeve": [0.1, 0.05, 0.01]}
     (images / "003_funnel_truth_keypoints.json").unlink()  # a session 10 run: the folds used the truth
-    _save_images(images, FoldResult(3, "funnel"), before.rgb, before.rgb, {**learned, "detector": "truth"}, before.depth)
+    save_fold_images(images, FoldResult(3, "funnel"), before.rgb, before.rgb, {**learned, "detector": "truth"}, before.depth)
     assert [t for t, *_ in bench.views(tmp_path)] == [3]
 
 
 def test_reference_folds_are_found_by_task_file_content_not_path(tmp_path: Path) -> None:
-    from funnels.skills.evaluate import _reference_path
+    from funnels.skills.evaluate import reference_path
 
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     np.savez(tmp_path / "a" / "t.npz", vertices=np.zeros((4, 3)))
     np.savez_compressed(tmp_path / "b" / "t.npz", vertices=np.zeros((4, 3)))  # the same tasks, other bytes
     target = {"x": 0.0, "y": 0.0, "theta": 0.0}
-    here, there = (_reference_path("refs", str(tmp_path / f / "t.npz"), 3, "shirt", target, {}, 0.2) for f in "ab")
+    here, there = (reference_path("refs", str(tmp_path / f / "t.npz"), 3, "shirt", target, {}, 0.2) for f in "ab")
     assert here == there and here.name.startswith("003_shirt_")
     np.savez(tmp_path / "b" / "t.npz", vertices=np.ones((4, 3)))
-    assert _reference_path("refs", str(tmp_path / "b" / "t.npz"), 3, "shirt", target, {}, 0.2) != here
-    assert _reference_path("refs", str(tmp_path / "a" / "t.npz"), 3, "shirt", {**target, "x": 0.1}, {}, 0.2) != here
-    assert _reference_path("refs", str(tmp_path / "a" / "t.npz"), 3, "shirt", target, {}, 0.4) != here  # fold speed
+    assert reference_path("refs", str(tmp_path / "b" / "t.npz"), 3, "shirt", target, {}, 0.2) != here
+    assert reference_path("refs", str(tmp_path / "a" / "t.npz"), 3, "shirt", {**target, "x": 0.1}, {}, 0.2) != here
+    assert reference_path("refs", str(tmp_path / "a" / "t.npz"), 3, "shirt", target, {}, 0.4) != here  # fold speed
 
 
 def test_reference_folds_are_named_by_every_backend_setting() -> None:
@@ -146,7 +146,7 @@ def test_a_fold_lying_flipped_over_is_measured_against_the_reference_turned_over
     from funnels.robots.sim.garments import FRONT, SEAM
     from funnels.robots.sim.tasks import make_task, place
     from funnels.skills import episode
-    from funnels.skills.evaluate import MEASURE_TREE, _load_text
+    from funnels.skills.evaluate import MEASURE_TREE, tree_from_text
 
     sim = SimBackend(image_size=64)
     try:
@@ -170,7 +170,7 @@ def test_a_fold_lying_flipped_over_is_measured_against_the_reference_turned_over
             text = MEASURE_TREE.format(target='{"x": 0, "y": 0, "theta": 0}', category="shirt")
             if params:
                 text = text.replace('result: "{fold}"', 'result: "{fold}", flipped_reference: false')
-            assert runner.run(_load_text(text, "measure"), sim, NullLog()).status == "SUCCESS"
+            assert runner.run(tree_from_text(text, "measure"), sim, NullLog()).status == "SUCCESS"
             return py_trees.blackboard.Blackboard.storage["/fold"]
 
         fold = measured(reference)

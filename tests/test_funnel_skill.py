@@ -438,7 +438,7 @@ def test_funnel_eval_images_are_what_keypoint_funnelled_reads(tmp_path: Path) ->
     depth = rng.uniform(0.9, 1.0, (96, 96)).astype(np.float32)
     keypoints = {"left_sleeve": [0.1, 0.05, 0.01], "right_sleeve": [-0.1, 0.05, 0.01]}
     obs = Observation(rgb, depth, camera, 3.0, truth={"category": "shirt", "keypoints": keypoints})
-    evaluate._save_final_view(tmp_path, 7, obs, {"iou": 0.7})
+    evaluate.save_final_view(tmp_path, 7, obs, {"iou": 0.7})
 
     spec = importlib.util.spec_from_file_location("keypoint_funnelled", ROOT / "bench" / "keypoint_funnelled.py")
     bench = importlib.util.module_from_spec(spec)

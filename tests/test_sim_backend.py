@@ -471,6 +471,31 @@ def test_folds_step_physics_at_the_finer_time_step(small_backend, monkeypatch) -
         SimBackend(dual_pick_place_substeps=0)
 
 
+def test_coarse_phases_of_a_fold_step_once_per_time_step(small_backend, monkeypatch) -> None:
+    """``dual_pick_place_coarse_phases``: those phases of a two-arm pick&place take one
+    physics step per world time step, the others ``dual_pick_place_substeps``; a phase name
+    no plan has is refused, naming the setting."""
+    backend, task = small_backend
+    backend.reset(task)
+    kp = backend.observe().truth["keypoints"]
+    one_arm = short_fold(backend)
+    two_arms = DualPickPlace(left=(one_arm.pick, one_arm.place), right=(tuple(kp["right_waist"]),
+                             (kp["right_waist"][0] - 0.05, kp["right_waist"][1], 0.0)), lift=0.05)
+    stepped = []
+    real = backend.world.step
+    monkeypatch.setattr(backend.world, "step", lambda n=1: (stepped.append(
+        (backend._motion.plan.phase_at(backend._motion.t), n)), real(n))[1])
+    monkeypatch.setattr(backend, "dual_pick_place_coarse_phases", frozenset({"lift", "carry"}))
+    run(backend.start(two_arms))
+    by_phase = {}
+    for phase, n in stepped:
+        by_phase.setdefault(phase, set()).add(n)
+    assert by_phase["lift"] == by_phase["carry"] == {1}, by_phase
+    assert by_phase["lower"] == {backend.dual_pick_place_substeps} == {2}, by_phase
+    with pytest.raises(ValueError, match="dual_pick_place_coarse_phases.*carying"):
+        SimBackend(dual_pick_place_coarse_phases=["lift", "carying"])
+
+
 def _settle_only(sim: SimBackend) -> None:
     """A reference job without actions: the canonical garment at the target, settled."""
     sim.reference_configuration(Pose2D(0.05, 0.0, 0.0), lambda obs, i: None, key="settled")

@@ -34,7 +34,7 @@ from ..base import (
     PickPlace,
 )
 from ..kinematics import ARMS, DualArm, KinematicsConfig
-from ..plans import PlanConfig, plan_action
+from ..plans import PICK_PLACE_PHASES, PlanConfig, plan_action
 from .camera import BACK_RGB, BOARD_RGB, FRONT_RGB, TABLE_RGB, CameraConfig, make_camera, render
 from .garments import BACK, Garment
 from .primitives import ClothMonitor, FaultLimits, SettleConfig, SimMotion
@@ -66,6 +66,9 @@ class SimBackend:
             hard shirts ended no better (IoU 0.730 against 0.749) in 1.27x the wall time.
         dual_pick_place_substeps: the same for a two-arm pick&place (the folds, the
             expert's drags): four-layer folds blew up at 1/240 s where 1/480 s held.
+        dual_pick_place_coarse_phases: phases of a two-arm pick&place (names as in
+            robots/plans.py: lift, carry, ...) stepped at the world time step all the
+            same, one physics step each.
         rest_before_pick_place: before a pick&place (folds included) starts, rebuild the
             world with the cloth where it lies, at rest (zero velocities, a fresh physics
             client): what a real shirt does between two actions, where the sim's
@@ -92,6 +95,7 @@ class SimBackend:
         grasp_fallback: float = 0.04,
         pick_place_substeps: int = 1,
         dual_pick_place_substeps: int = 2,
+        dual_pick_place_coarse_phases: tuple[str, ...] | list[str] = (),
         rest_before_pick_place: bool = True,
         world: WorldConfig | dict | None = None,
         kinematics: KinematicsConfig | dict | None = None,
@@ -124,6 +128,11 @@ class SimBackend:
                 raise ValueError(f"{name} must be >= 1, not {value}")
         self.pick_place_substeps = pick_place_substeps
         self.dual_pick_place_substeps = dual_pick_place_substeps
+        unknown_phases = sorted(set(dual_pick_place_coarse_phases) - set(PICK_PLACE_PHASES))
+        if isinstance(dual_pick_place_coarse_phases, str) or unknown_phases:
+            raise ValueError(f"dual_pick_place_coarse_phases must list pick&place phases "
+                             f"({', '.join(PICK_PLACE_PHASES)}), not {dual_pick_place_coarse_phases!r}")
+        self.dual_pick_place_coarse_phases = frozenset(dual_pick_place_coarse_phases)
         self.rest_before_pick_place = rest_before_pick_place
         self.world = SimWorld(_cfg(WorldConfig, world))
         self.kin = DualArm(_cfg(KinematicsConfig, kinematics))
@@ -281,7 +290,8 @@ class SimBackend:
         action, plan, times, q = solved
         if self.rest_before_pick_place and isinstance(action, (PickPlace, DualPickPlace)):
             self.bring_to_rest()
-        self._motion = SimMotion(self, plan, times, q, type(action).__name__, substeps=self.substeps_for(action))
+        self._motion = SimMotion(self, plan, times, q, type(action).__name__, substeps=self.substeps_for(action),
+                                 coarse_phases=self.coarse_phases_for(action))
         return self._motion
 
     def check(self, action: Action) -> str | None:
@@ -328,6 +338,10 @@ class SimBackend:
         if isinstance(action, DualPickPlace):
             return self.dual_pick_place_substeps
         return self.pick_place_substeps if isinstance(action, PickPlace) else 1
+
+    def coarse_phases_for(self, action: Action) -> frozenset[str]:
+        """The phases of ``action`` stepped once per world time step whatever its substeps."""
+        return self.dual_pick_place_coarse_phases if isinstance(action, DualPickPlace) else frozenset()
 
     def load_task(self, path: str, index: int = 0) -> Task:
         """Task ``index`` of a task file (``funnels tasks generate``)."""

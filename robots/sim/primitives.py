@@ -172,12 +172,16 @@ class SimMotion:
         q: arm -> (T, 6) joint trajectories along the plan.
         name: for reasons and logs.
         substeps: physics steps per world time step (finer for pick&place).
+        coarse_phases: plan phases stepped with one physics step per time step whatever
+            ``substeps`` says.
     """
 
     def __init__(self, backend: "SimBackend", plan: Plan, times: np.ndarray,
-                 q: dict[str, np.ndarray], name: str, substeps: int = 1) -> None:
+                 q: dict[str, np.ndarray], name: str, substeps: int = 1,
+                 coarse_phases: frozenset[str] = frozenset()) -> None:
         self.b = backend
         self.substeps = substeps
+        self.coarse_phases = coarse_phases
         self.plan = plan
         self.times = times
         self.q = q
@@ -255,7 +259,8 @@ class SimMotion:
         b._clock += dt
         self.steps += 1
         if w.holding() or not b.monitor.settled or self.plan.tool == "iron":
-            w.step(self.substeps)
+            coarse = in_plan and self.coarse_phases and self.plan.phase_at(self.t) in self.coarse_phases
+            w.step(1 if coarse else self.substeps)
             self.physics_steps += 1
             fault = b.monitor.after_step(w.vertices())
             if (fault and fault.blew_up and self._hands_off()
