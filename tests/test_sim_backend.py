@@ -8,6 +8,7 @@ physics.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +20,8 @@ from funnels.robots.sim.garments import CATEGORIES, make_garment
 from funnels.robots.sim.primitives import ClothMonitor, FaultLimits
 from funnels.robots.sim.tasks import GenerationConfig, load_tasks, make_task, save_tasks
 from funnels.robots.sim.world import SimWorld, rest_edge_lengths
+
+DATA = Path(__file__).parent / "data"
 
 pytestmark = pytest.mark.slow
 CHEAP = GenerationConfig(settle_time=0.3, min_settle=0.1, lift_range=(0.5, 0.7), drag_range=(0.5, 0.6),
@@ -126,8 +129,27 @@ def test_tasks_reset_to_exactly_the_stored_positions(tmp_path) -> None:
         for t, lt in zip(tasks, loaded):
             assert (lt.category, lt.instance_seed, lt.split, lt.params) == (t.category, t.instance_seed, t.split, t.params)
             b.reset(lt)
-            np.testing.assert_array_equal(b.world.vertices(), t.vertices)
+            np.testing.assert_array_equal(b.world.vertices(), b.world.out_of_solids(t.vertices))
             np.testing.assert_array_equal(b.observe().truth["goal_vertices"], t.goal_vertices())
+    finally:
+        b.close()
+
+
+def test_a_vertex_left_inside_the_table_is_put_on_it_and_the_cloth_stays_calm() -> None:
+    """A state the solver left with a vertex 1.9 cm inside the table (fold table task 26,
+    where every action from it then failed): loaded, that vertex lies on the table top and
+    the first physics step moves nothing far (it threw vertices 0.2-0.5 m before)."""
+    task = load_tasks(DATA / "sunk_vertex_shirt.npz")[0]
+    assert task.vertices[:, 2].min() < -0.015
+    b = SimBackend(image_size=64)
+    try:
+        b.reset(task)
+        before = b.world.vertices()
+        assert before[:, 2].min() >= 0.0
+        moved = np.flatnonzero(np.any(before != task.vertices, axis=1))
+        assert moved.size and np.all(task.vertices[moved, 2] < 0.0)  # only what was inside moved
+        b.world.step()
+        assert np.linalg.norm(b.world.vertices() - before, axis=1).max() < 0.05
     finally:
         b.close()
 

@@ -205,7 +205,26 @@ class SimWorld:
         if n != garment.n_vertices:  # pybullet would merge duplicate vertices: never silently
             raise RuntimeError(f"pybullet loaded {n} vertices for a {garment.n_vertices}-vertex mesh")
         if positions is not None:
-            self.set_vertices(positions)
+            self.set_vertices(self.out_of_solids(positions))
+
+    def out_of_solids(self, positions: np.ndarray) -> np.ndarray:
+        """``positions`` with every vertex inside the table (or the board) moved up onto its
+        top. The solver leaves a vertex a few cm inside now and then; a world rebuilt with
+        it there threw other vertices 0.2-0.7 m in its first step, and every later action
+        from that state failed (3 of 3 reloads, fold table task 26; 0 of 3 with it lifted)."""
+        v = np.array(positions, dtype=np.float64)
+        cfg = self.config
+        hx, hy = cfg.table_half
+        boxes = [((-hx, hx), (-hy, hy), -cfg.table_thickness, 0.0)]
+        if self.board is not None:
+            b = cfg.board
+            boxes.append(((b.center[0] - b.size[0] / 2, b.center[0] + b.size[0] / 2),
+                          (b.center[1] - b.size[1] / 2, b.center[1] + b.size[1] / 2), 0.0, b.height))
+        for (x0, x1), (y0, y1), bottom, top in boxes:
+            inside = ((v[:, 0] > x0) & (v[:, 0] < x1) & (v[:, 1] > y0) & (v[:, 1] < y1)
+                      & (v[:, 2] > bottom) & (v[:, 2] < top))
+            v[inside, 2] = top
+        return v
 
     # ----------------------------------------------------------------------- state
     def vertices(self) -> np.ndarray:
