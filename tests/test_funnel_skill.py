@@ -112,7 +112,9 @@ def test_a_retry_after_a_later_failure_flings_even_when_converged(tmp_path: Path
     result, started = run_in_sim(path)
     if fling_on_retry:
         assert result.status == "SUCCESS", result.reason
-        assert [type(a).__name__ for a in started] == ["Fling"]
+        # The retry's first action is the fling (if the arms cannot reach it, the skill
+        # recentres the garment and flings then, as after any refused fling).
+        assert started and type(started[0]).__name__ == "Fling", started
     else:  # converged at once both times: nothing moved, the condition failed twice
         assert result.status == "FAILURE" and started == []
 
