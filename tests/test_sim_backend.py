@@ -129,7 +129,7 @@ def test_tasks_reset_to_exactly_the_stored_positions(tmp_path) -> None:
         for t, lt in zip(tasks, loaded):
             assert (lt.category, lt.instance_seed, lt.split, lt.params) == (t.category, t.instance_seed, t.split, t.params)
             b.reset(lt)
-            np.testing.assert_array_equal(b.world.vertices(), b.world.out_of_solids(t.vertices))
+            np.testing.assert_array_equal(b.world.vertices(), t.vertices)
             np.testing.assert_array_equal(b.observe().truth["goal_vertices"], t.goal_vertices())
     finally:
         b.close()
@@ -137,11 +137,12 @@ def test_tasks_reset_to_exactly_the_stored_positions(tmp_path) -> None:
 
 def test_a_vertex_left_inside_the_table_is_put_on_it_and_the_cloth_stays_calm() -> None:
     """A state the solver left with a vertex 1.9 cm inside the table (fold table task 26,
-    where every action from it then failed): loaded, that vertex lies on the table top and
-    the first physics step moves nothing far (it threw vertices 0.2-0.5 m before)."""
+    where every action from it then failed): with ``lift_out_of_solids``, loaded, that
+    vertex lies on the table top and the first physics step moves nothing far (without,
+    it threw vertices 0.2-0.5 m)."""
     task = load_tasks(DATA / "sunk_vertex_shirt.npz")[0]
     assert task.vertices[:, 2].min() < -0.015
-    b = SimBackend(image_size=64)
+    b = SimBackend(image_size=64, world={"lift_out_of_solids": True})
     try:
         b.reset(task)
         before = b.world.vertices()

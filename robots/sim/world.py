@@ -91,6 +91,10 @@ class WorldConfig:
             shirt 6.6 cm (1.0 x 1.0: 0.3 cm, measured), which no real shirt on a table does.
             The cloth's own friction also acts cloth on cloth, and at 1.0 four-layer folds
             blew up: 0.8 x 1.25.
+        lift_out_of_solids: put vertices left inside the table or board on its top
+            whenever the world is rebuilt (``out_of_solids``). Off: it cured fold table
+            task 26, whose state threw vertices at every rebuild, but that table's first
+            21 tasks then folded 13 times against 18 without it (session 22).
     """
 
     time_step: float = 1.0 / 240.0
@@ -102,6 +106,7 @@ class WorldConfig:
     drop_height: float = 0.012
     table_thickness: float = 1.0
     table_friction: float = 1.25
+    lift_out_of_solids: bool = False
 
 
 class SimWorld:
@@ -205,7 +210,7 @@ class SimWorld:
         if n != garment.n_vertices:  # pybullet would merge duplicate vertices: never silently
             raise RuntimeError(f"pybullet loaded {n} vertices for a {garment.n_vertices}-vertex mesh")
         if positions is not None:
-            self.set_vertices(self.out_of_solids(positions))
+            self.set_vertices(self.out_of_solids(positions) if self.config.lift_out_of_solids else positions)
 
     def out_of_solids(self, positions: np.ndarray) -> np.ndarray:
         """``positions`` with every vertex inside the table (or the board) moved up onto its
