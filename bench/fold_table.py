@@ -12,6 +12,7 @@ can be made in several sittings and Ctrl-C loses only the folds running.
     python bench/fold_table.py [--n 50] [--workers 2] [--policy expert] [--out runs/fold_table]
     python bench/fold_table.py --only 5,7,9 --starts funnel --out runs/fold_table_some  # some tasks again
     python bench/fold_table.py --only 5,7,9 --starts funnel --detector truth --out runs/fold_truth  # keypoints' share
+    python bench/fold_table.py --starts funnel --config lift.yaml --out runs/fold_table_lift  # other sim settings
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --threshold 0.2  # re-table
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --pictures docs/img/fold_threshold.png
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --before-after 2 --pictures docs/img/fold_before_after.png
@@ -100,6 +101,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tasks-dir", type=Path, default=Path("runs/bench_tasks"))
     parser.add_argument("--out", type=Path, default=Path("runs/fold_table"))
+    parser.add_argument("--config", type=Path, help="sim settings for every episode (YAML, as `funnels run --config`)")
     parser.add_argument("--summarise", type=Path, help="only re-table this folds.csv (no simulation)")
     parser.add_argument("--threshold", type=float, default=FOLD_SUCCESS_THRESHOLD, help="success: R_unf under this")
     parser.add_argument("--pictures", type=Path, help="with --summarise: write the folds just inside and just "
@@ -129,11 +131,25 @@ def main() -> None:
     tasks = task_file(args.tasks_dir, "shirt", max(args.n, 50), args.seed)
     from funnels.behaviours.cli import policy_spec
 
+    from funnels.behaviours.cli import load_backend_config
+    from funnels.behaviours.errors import TreeError
+
     only = [int(i) for i in args.only.split(",")] if args.only else None
+    try:
+        config = load_backend_config(args.config, "sim")
+        if config:  # nested settings (world: {...}) are checked when a backend is built
+            from funnels.robots.base import make_backend
+
+            make_backend("sim", config).close()
+    except TreeError as exc:
+        raise SystemExit(f"fold_table: {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise SystemExit(f"fold_table: {args.config}: {exc}") from None
+    given = {"backend": config} if config else {}  # only when given: older runs still resume
     try:
         results = evaluate.evaluate_fold(tasks, n=args.n, indices=only, workers=args.workers,
                                          starts=args.starts.split(","), policy=policy_spec(args.policy),
-                                         detector=args.detector, out=args.out, resume=True,
+                                         detector=args.detector, out=args.out, resume=True, **given,
                                          images=str((args.out / "images").resolve()),
                                          references=str((args.out / "references").resolve()))
     except ValueError as exc:  # the folder holds another run, or an unfinished one at another code version
