@@ -542,7 +542,55 @@ def load_backend_config(path: Path | None, backend: str) -> dict[str, Any]:
                 line, col = doc.key_marks[key]
                 raise TreeError([Diagnostic(display, line, col, f"backend '{backend}' has no setting '{key}'{hint}; "
                                                                 f"settings: {', '.join(sorted(accepted))}")])
+        hints = _hints(factory)
+        for key, node in doc.value.items():
+            sub = _dataclass_in(hints.get(key))
+            if sub is not None:
+                _check_settings(node, sub, display, key)
     return doc.plain()
+
+
+def _hints(factory: Any) -> dict[str, Any]:
+    import typing
+
+    try:
+        return typing.get_type_hints(factory.__init__ if inspect.isclass(factory) else factory)
+    except Exception:  # noqa: BLE001 - unresolvable annotations: nothing nested to check
+        return {}
+
+
+def _dataclass_in(annotation: Any) -> Any:
+    """The dataclass an annotation such as ``WorldConfig | dict | None`` names, if any."""
+    import dataclasses
+    import typing
+
+    for t in (annotation, *typing.get_args(annotation)):
+        if isinstance(t, type) and dataclasses.is_dataclass(t):
+            return t
+    return None
+
+
+def _check_settings(node: Any, cls: Any, display: str, dotted: str) -> None:
+    """A nested settings block (``world: {...}``) against its dataclass, with its line:
+    else a typo there surfaced as a TypeError from the first episode."""
+    import dataclasses
+    import difflib
+    import typing
+
+    if not isinstance(node.value, dict):
+        return
+    fields = {f.name for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    for key, sub in node.value.items():
+        if key not in fields:
+            close = difflib.get_close_matches(str(key), sorted(fields), n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            line, col = node.key_marks.get(key, (node.line, node.column))
+            raise TreeError([Diagnostic(display, line, col, f"'{dotted}' has no setting '{key}'{hint}; "
+                                                            f"settings: {', '.join(sorted(fields))}")])
+        inner = _dataclass_in(hints.get(key))
+        if inner is not None:
+            _check_settings(sub, inner, display, f"{dotted}.{key}")
 
 
 def _factory(backend: str) -> Any:

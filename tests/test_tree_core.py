@@ -16,7 +16,7 @@ import py_trees
 import pytest
 
 from funnels.behaviours import runner
-from funnels.behaviours.cli import main
+from funnels.behaviours.cli import load_backend_config, main
 from funnels.behaviours.errors import TreeError
 from funnels.behaviours.loader import load_tree
 from funnels.behaviours.registry import REGISTRY
@@ -291,6 +291,12 @@ def test_backend_config_errors_point_at_the_line(tmp_path: Path, capsys) -> None
     assert main(["run", str(ok), "--backend", "null", "--config", str(config), "--no-log"]) == 2
     err = capsys.readouterr().err
     assert "null.yaml:2:1: backend 'null' has no setting 'tick_perod' (did you mean 'tick_period'?)" in err
+    nested = write(tmp_path, "image_size: 64\nworld:\n  material: {mass: 0.2, fricton: 0.5}\n", "sim.yaml")
+    with pytest.raises(TreeError) as err:
+        load_backend_config(nested, "sim")
+    assert "sim.yaml:3:25: 'world.material' has no setting 'fricton' (did you mean 'friction'?)" in str(err.value)
+    good = write(tmp_path, "world:\n  lift_out_of_solids: true\n  material: {friction: 0.5}\n", "good.yaml")
+    assert load_backend_config(good, "sim") == {"world": {"lift_out_of_solids": True, "material": {"friction": 0.5}}}
 
 
 def test_ctrl_c_terminates_running_behaviours_and_exits_130(tmp_path: Path) -> None:
