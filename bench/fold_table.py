@@ -137,7 +137,7 @@ def main() -> None:
     only = [int(i) for i in args.only.split(",")] if args.only else None
     try:
         config = load_backend_config(args.config, "sim")
-        if config:  # nested settings (world: {...}) are checked when a backend is built
+        if config:  # values (substeps >= 1, phase names) are checked when a backend is built
             from funnels.robots.base import make_backend
 
             make_backend("sim", config).close()
