@@ -129,9 +129,7 @@ def main() -> None:
 
     start = time.monotonic()
     tasks = task_file(args.tasks_dir, "shirt", max(args.n, 50), args.seed)
-    from funnels.behaviours.cli import policy_spec
-
-    from funnels.behaviours.cli import load_backend_config
+    from funnels.behaviours.cli import load_backend_config, policy_spec
     from funnels.behaviours.errors import TreeError
 
     only = [int(i) for i in args.only.split(",")] if args.only else None
