@@ -535,19 +535,24 @@ def load_backend_config(path: Path | None, backend: str) -> dict[str, Any]:
     if accepted is not None:
         for key in doc.value:
             if key not in accepted:
-                import difflib
-
-                close = difflib.get_close_matches(key, sorted(accepted), n=1)
-                hint = f" (did you mean '{close[0]}'?)" if close else ""
-                line, col = doc.key_marks[key]
-                raise TreeError([Diagnostic(display, line, col, f"backend '{backend}' has no setting '{key}'{hint}; "
-                                                                f"settings: {', '.join(sorted(accepted))}")])
+                raise _unknown_setting(doc, key, accepted, display, f"backend '{backend}'")
         hints = _hints(factory)
         for key, node in doc.value.items():
             sub = _dataclass_in(hints.get(key))
             if sub is not None:
                 _check_settings(node, sub, display, key)
     return doc.plain()
+
+
+def _unknown_setting(node: Any, key: str, known: set[str], display: str, owner: str) -> TreeError:
+    """``owner`` has no setting ``key``: at its line, with a did-you-mean and the known ones."""
+    import difflib
+
+    close = difflib.get_close_matches(str(key), sorted(known), n=1)
+    hint = f" (did you mean '{close[0]}'?)" if close else ""
+    line, col = node.key_marks.get(key, (node.line, node.column))
+    return TreeError([Diagnostic(display, line, col, f"{owner} has no setting '{key}'{hint}; "
+                                                     f"settings: {', '.join(sorted(known))}")])
 
 
 def _hints(factory: Any) -> dict[str, Any]:
@@ -574,7 +579,6 @@ def _check_settings(node: Any, cls: Any, display: str, dotted: str) -> None:
     """A nested settings block (``world: {...}``) against its dataclass, with its line:
     else a typo there surfaced as a TypeError from the first episode."""
     import dataclasses
-    import difflib
     import typing
 
     if not isinstance(node.value, dict):
@@ -583,11 +587,7 @@ def _check_settings(node: Any, cls: Any, display: str, dotted: str) -> None:
     hints = typing.get_type_hints(cls)
     for key, sub in node.value.items():
         if key not in fields:
-            close = difflib.get_close_matches(str(key), sorted(fields), n=1)
-            hint = f" (did you mean '{close[0]}'?)" if close else ""
-            line, col = node.key_marks.get(key, (node.line, node.column))
-            raise TreeError([Diagnostic(display, line, col, f"'{dotted}' has no setting '{key}'{hint}; "
-                                                            f"settings: {', '.join(sorted(fields))}")])
+            raise _unknown_setting(node, key, fields, display, f"'{dotted}'")
         inner = _dataclass_in(hints.get(key))
         if inner is not None:
             _check_settings(sub, inner, display, f"{dotted}.{key}")

@@ -27,7 +27,6 @@ a summary line.
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import math
 import os
@@ -123,8 +122,13 @@ def fold_state(tasks: str, index: int, variant: str, *, variants: dict[str, tupl
         for suffix in ("", "_base"):
             if suffix:  # the base variant's reference under this one's key, then measure again
                 base_speed, base_settings = next(iter(variants.values()))
+                base_sim = make_backend("sim", base_settings)  # only for its settings: cheap, no cloth
+                try:
+                    base_reference = evaluate.reference_settings(base_sim)
+                finally:
+                    base_sim.close()
                 path = evaluate.reference_path(references, tasks, index, task.category, TARGET,
-                                               reference_settings_of(base_settings), base_speed)
+                                               base_reference, base_speed)
                 remember(sim, Target.model_validate(TARGET).pose(),
                          reference_key(task.category, REFERENCE_LIFT, speed), np.load(path))
             tree = evaluate.tree_from_text(measure, "measure")
@@ -157,15 +161,6 @@ def parse_variant(variant: str) -> tuple[float, dict]:
     if config and not Path(config).is_file():
         raise ValueError(f"variant {variant!r}: {config}: no such file")
     return value, load_backend_config(Path(config), "sim") if config else {}
-
-
-def reference_settings_of(settings: dict) -> dict:
-    """evaluate.reference_settings of a sim built with ``settings`` (without building one)."""
-    from funnels.robots.sim.backend import SimBackend
-
-    defaults = {k: p.default for k, p in inspect.signature(SimBackend.__init__).parameters.items()
-                if p.default is not inspect.Parameter.empty}
-    return {k: v for k, v in {**defaults, **settings}.items() if k != "seed"}
 
 
 def main() -> int:
