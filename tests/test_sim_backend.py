@@ -155,6 +155,30 @@ def test_a_vertex_left_inside_the_table_is_put_on_it_and_the_cloth_stays_calm() 
         b.close()
 
 
+def test_a_fault_before_any_grasp_goes_on_with_the_sunk_vertices_lifted() -> None:
+    """The same state rebuilt as it was (settings as default): its first physics step throws
+    vertices, and before this every action from it was refused (task 26: all 9). A fault
+    before the plan touches the cloth now lifts what is inside the table and goes on."""
+    task = load_tasks(DATA / "sunk_vertex_shirt.npz")[0]
+    b = SimBackend(image_size=64)
+    try:
+        b.reset(task)
+        faulted = 0
+        for _ in range(3):
+            b.restore_state(task.vertices)
+            m = b.start(Home())
+            while m.poll() is MotionStatus.RUNNING:
+                pass
+            assert m.poll() is MotionStatus.SUCCESS, m.reason
+            recovered = b.last_motion_info["recovered"]
+            faulted += bool(recovered)
+            assert all("before any grasp" in r and "lifted onto it" in r for r in recovered)
+            assert b.world.vertices()[:, 2].min() > -0.005
+        assert faulted  # the state is the bad one: its rebuilt world faults (3 of 3 here)
+    finally:
+        b.close()
+
+
 def test_backend_protocol_and_defaults(backend: SimBackend, canonical_shirt) -> None:
     assert isinstance(backend, Backend)
     assert make_backend("sim", {"image_size": 32}).name == "sim"

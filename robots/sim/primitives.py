@@ -192,7 +192,10 @@ class SimMotion:
         self.settle_time = 0.0
         self._next_event = 0
         self.missed: list[str] = []
-        self.recovered: list[str] = []  # blow-ups after the release, undone (FaultLimits)
+        self.recovered: list[str] = []  # faults undone and gone on from (FaultLimits, _lift_sunk_vertices)
+        self._touched = False  # a gripper has closed on the cloth in this motion
+        self._lifted = False  # this motion has already lifted sunk vertices once
+        self._release_recoveries = 0
         self.ticks = 0
         self.steps = 0
         self.physics_steps = 0
@@ -263,9 +266,12 @@ class SimMotion:
             w.step(1 if coarse else self.substeps)
             self.physics_steps += 1
             fault = b.monitor.after_step(w.vertices())
+            if fault and not self._touched and not self._lifted and self._lift_sunk_vertices(fault):
+                fault = None  # going on from the lifted state
             if (fault and fault.blew_up and self._hands_off()
-                    and len(self.recovered) < b.fault_limits.recoveries_after_release):
+                    and self._release_recoveries < b.fault_limits.recoveries_after_release):
                 self.recovered.append(f"{fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)})")
+                self._release_recoveries += 1
                 b.restore_last_good()
             elif fault and not fault.blew_up:
                 # Cloth sliding off the table: the last good state is already at the edge
@@ -286,6 +292,25 @@ class SimMotion:
                 return True
         return False
 
+    def _lift_sunk_vertices(self, fault) -> bool:
+        """A fault before the plan has touched the cloth is the rebuilt world's own: the
+        solver had left a vertex a few cm inside the table, and a world loaded with it there
+        threw other vertices 0.2-0.5 m in its first step (fold table task 26: every later
+        action from that state failed the same way). Go on from the state the motion
+        started in with those vertices on the table top (``SimWorld.out_of_solids``); True
+        when there were any. Only here, not at every load: lifting them at every load
+        changed every task and folded 13 of 21 against 18 (session 22)."""
+        lifted = self.b.world.out_of_solids(self.start_positions)
+        n = int(np.any(lifted != self.start_positions, axis=1).sum())
+        if n == 0:
+            return False
+        self._lifted = True
+        self.recovered.append(f"{fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}) before any grasp: "
+                              f"went on with {n} vertices inside the table lifted onto it")
+        self.start_positions = lifted
+        self.b.restore_state(lifted)
+        return True
+
     def _hands_off(self) -> bool:
         """Nothing the plan does touches the cloth now, so a blow-up is the cloth's own: the
         plan grasped cloth and has let go of it all, or it is an iron stroke (the sim's iron
@@ -300,6 +325,7 @@ class SimMotion:
         w = self.b.world
         if ev.close:
             n = w.grasp(ev.arm, np.asarray(ev.point), radius=self.b.grasp_radius, fallback=self.b.grasp_fallback)
+            self._touched = True
             if n == 0:
                 self.missed.append(f"{ev.arm} gripper found no cloth within {self.b.grasp_fallback * 100:.0f} cm "
                                    f"of {np.round(ev.point, 3).tolist()}")
