@@ -504,8 +504,9 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
 
 
 def load_backend_config(path: Path | None, backend: str) -> dict[str, Any]:
-    """The backend config file as keyword arguments, checked against the backend's own
-    signature (or its ``Config`` model) with file:line:column errors."""
+    """The backend config file as keyword arguments, checked with file:line:column errors
+    by the backend's own ``config_from_node``, ``Config`` model or ``check_settings`` (names
+    and values, nested ones included), else against its signature's names."""
     if path is None:
         return {}
     from funnels.behaviours.source import read_yaml
@@ -531,17 +532,33 @@ def load_backend_config(path: Path | None, backend: str) -> dict[str, Any]:
                 dotted = ".".join(str(p) for p in err["loc"])
                 problems.append(Diagnostic(display, line, col, f"'{dotted}': {err['msg']}"))
             raise TreeError(problems) from None
+    checker = getattr(factory, "check_settings", None)
+    if checker is not None:  # the backend walks its own settings, names and values
+        from funnels.robots.base import SettingError
+
+        try:
+            checker(doc.plain())
+        except SettingError as exc:
+            if exc.known is not None:
+                owner_path, key = exc.path[:-1], exc.path[-1]
+                owner = f"'{'.'.join(owner_path)}'" if owner_path else f"backend '{backend}'"
+                raise _unknown_setting(_node_at(doc, owner_path), key, exc.known, display, owner) from None
+            line, col = doc.at(exc.path)
+            raise TreeError([Diagnostic(display, line, col, str(exc))]) from None
+        return doc.plain()
     accepted = _parameters(factory)
     if accepted is not None:
         for key in doc.value:
             if key not in accepted:
                 raise _unknown_setting(doc, key, accepted, display, f"backend '{backend}'")
-        hints = _hints(factory)
-        for key, node in doc.value.items():
-            sub = _dataclass_in(hints.get(key))
-            if sub is not None:
-                _check_settings(node, sub, display, key)
     return doc.plain()
+
+
+def _node_at(doc: Any, path: tuple[str, ...]) -> Any:
+    node = doc
+    for part in path:
+        node = node.value[part]
+    return node
 
 
 def _unknown_setting(node: Any, key: str, known: set[str], display: str, owner: str) -> TreeError:
@@ -553,44 +570,6 @@ def _unknown_setting(node: Any, key: str, known: set[str], display: str, owner: 
     line, col = node.key_marks.get(key, (node.line, node.column))
     return TreeError([Diagnostic(display, line, col, f"{owner} has no setting '{key}'{hint}; "
                                                      f"settings: {', '.join(sorted(known))}")])
-
-
-def _hints(factory: Any) -> dict[str, Any]:
-    import typing
-
-    try:
-        return typing.get_type_hints(factory.__init__ if inspect.isclass(factory) else factory)
-    except Exception:  # noqa: BLE001 - unresolvable annotations: nothing nested to check
-        return {}
-
-
-def _dataclass_in(annotation: Any) -> Any:
-    """The dataclass an annotation such as ``WorldConfig | dict | None`` names, if any."""
-    import dataclasses
-    import typing
-
-    for t in (annotation, *typing.get_args(annotation)):
-        if isinstance(t, type) and dataclasses.is_dataclass(t):
-            return t
-    return None
-
-
-def _check_settings(node: Any, cls: Any, display: str, dotted: str) -> None:
-    """A nested settings block (``world: {...}``) against its dataclass, with its line:
-    else a typo there surfaced as a TypeError from the first episode."""
-    import dataclasses
-    import typing
-
-    if not isinstance(node.value, dict):
-        return
-    fields = {f.name for f in dataclasses.fields(cls)}
-    hints = typing.get_type_hints(cls)
-    for key, sub in node.value.items():
-        if key not in fields:
-            raise _unknown_setting(node, key, fields, display, f"'{dotted}'")
-        inner = _dataclass_in(hints.get(key))
-        if inner is not None:
-            _check_settings(sub, inner, display, f"{dotted}.{key}")
 
 
 def _factory(backend: str) -> Any:

@@ -134,15 +134,9 @@ def main() -> None:
 
     only = [int(i) for i in args.only.split(",")] if args.only else None
     try:
-        config = load_backend_config(args.config, "sim")
-        if config:  # values (substeps >= 1, phase names) are checked when a backend is built
-            from funnels.robots.base import make_backend
-
-            make_backend("sim", config).close()
+        config = load_backend_config(args.config, "sim")  # names and values, at their lines
     except TreeError as exc:
         raise SystemExit(f"fold_table: {exc}") from None
-    except (TypeError, ValueError) as exc:
-        raise SystemExit(f"fold_table: {args.config}: {exc}") from None
     given = {"backend": config} if config else {}  # only when given: older runs still resume
     try:
         results = evaluate.evaluate_fold(tasks, n=args.n, indices=only, workers=args.workers,

@@ -284,6 +284,17 @@ class NullBackend:
 # --------------------------------------------------------------------------- registry
 BackendFactory = Callable[..., Backend]
 # name -> "module:attribute", imported only when chosen (pybullet and ur_rtde are heavy).
+class SettingError(ValueError):
+    """A backend setting refused before anything is built: ``path`` names it (``("world",
+    "material", "friction")``), so a config file's reader can point at its line; ``known``,
+    for a name the backend does not have, lists the names it does."""
+
+    def __init__(self, path: tuple[str, ...], message: str, known: set[str] | None = None) -> None:
+        super().__init__(message)
+        self.path = path
+        self.known = known
+
+
 _BACKENDS: dict[str, str | BackendFactory] = {
     "null": NullBackend,
     "sim": "funnels.robots.sim.backend:SimBackend",

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from funnels.robots.base import Backend, DualPickPlace, Fling, Home, IronStroke, MotionStatus, PickPlace, Pose2D, make_backend
+from funnels.robots.base import (Backend, DualPickPlace, Fling, Home, IronStroke, MotionStatus, PickPlace, Pose2D,
+                                 SettingError, make_backend)
 from funnels.robots.sim.backend import SimBackend
 from funnels.robots.sim.camera import cloth_mask_from_rgb
 from funnels.robots.sim.garments import CATEGORIES, make_garment
@@ -402,8 +403,9 @@ def test_nested_settings_from_a_tree_file_reach_the_world() -> None:
         assert b.world.config.material.friction == 0.3 and b.world.config.table_friction == 0.9
     finally:
         b.close()
-    with pytest.raises(TypeError, match="Material has no field.*frictoin"):
+    with pytest.raises(SettingError, match="'world.material' has no setting 'frictoin'") as refused:
         SimBackend(world={"material": {"frictoin": 0.3}})
+    assert refused.value.path == ("world", "material", "frictoin") and "friction" in refused.value.known
 
 
 def test_cancelled_fling_leaves_a_valid_state(backend: SimBackend, canonical_shirt) -> None:

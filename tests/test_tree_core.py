@@ -295,6 +295,16 @@ def test_backend_config_errors_point_at_the_line(tmp_path: Path, capsys) -> None
     with pytest.raises(TreeError) as err:
         load_backend_config(nested, "sim")
     assert "sim.yaml:3:25: 'world.material' has no setting 'fricton' (did you mean 'friction'?)" in str(err.value)
+    # Values the backend refuses are named at their line before any episode builds one.
+    for text, where, message in (
+            ("image_size: 64\npick_place_substeps: 0\n", "2:22", "'pick_place_substeps': expected a whole number >= 1, got 0"),
+            ("dual_pick_place_coarse_phases: [lift, carying]\n", "1:32",
+             "'dual_pick_place_coarse_phases': expected a list of pick&place phases"),
+            ("world:\n  material: 0.5\n", "2:13", "'world.material': expected a mapping of Material settings, got float"),
+            ("wrld: {}\n", "1:1", "backend 'sim' has no setting 'wrld' (did you mean 'world'?)")):
+        with pytest.raises(TreeError) as err:
+            load_backend_config(write(tmp_path, text, "values.yaml"), "sim")
+        assert f"values.yaml:{where}: {message}" in str(err.value)
     good = write(tmp_path, "world:\n  lift_out_of_solids: true\n  material: {friction: 0.5}\n", "good.yaml")
     assert load_backend_config(good, "sim") == {"world": {"lift_out_of_solids": True, "material": {"friction": 0.5}}}
 

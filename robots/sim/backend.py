@@ -15,6 +15,7 @@ board's colour, in the ironing scene).
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import typing
 from typing import Any
 
@@ -32,6 +33,7 @@ from ..base import (
     MotionStatus,
     Observation,
     PickPlace,
+    SettingError,
 )
 from ..kinematics import ARMS, DualArm, KinematicsConfig
 from ..plans import PICK_PLACE_PHASES, PlanConfig, plan_action
@@ -107,7 +109,9 @@ class SimBackend:
         **unknown: Any,
     ) -> None:
         if unknown:
-            raise TypeError(f"SimBackend got unknown config keys: {', '.join(sorted(unknown))}")
+            raise SettingError((sorted(unknown)[0],), f"SimBackend got unknown config keys: {', '.join(sorted(unknown))}",
+                               known=_setting_names())
+        _check_values(pick_place_substeps, dual_pick_place_substeps, dual_pick_place_coarse_phases)
         # The arguments as given (only they are in locals() here), to build an equal backend
         # in another process (reference prefetch).
         self._config = {k: v for k, v in locals().items() if k not in ("self", "unknown", "__class__")}
@@ -122,25 +126,17 @@ class SimBackend:
         self.plan_sample = plan_sample
         self.grasp_radius = grasp_radius
         self.grasp_fallback = grasp_fallback
-        for name, value in (("pick_place_substeps", pick_place_substeps),
-                            ("dual_pick_place_substeps", dual_pick_place_substeps)):
-            if value < 1:
-                raise ValueError(f"{name} must be >= 1, not {value}")
         self.pick_place_substeps = pick_place_substeps
         self.dual_pick_place_substeps = dual_pick_place_substeps
-        unknown_phases = sorted(set(dual_pick_place_coarse_phases) - set(PICK_PLACE_PHASES))
-        if isinstance(dual_pick_place_coarse_phases, str) or unknown_phases:
-            raise ValueError(f"dual_pick_place_coarse_phases must list pick&place phases "
-                             f"({', '.join(PICK_PLACE_PHASES)}), not {dual_pick_place_coarse_phases!r}")
         self.dual_pick_place_coarse_phases = frozenset(dual_pick_place_coarse_phases)
         self.rest_before_pick_place = rest_before_pick_place
-        self.world = SimWorld(_cfg(WorldConfig, world))
-        self.kin = DualArm(_cfg(KinematicsConfig, kinematics))
-        self.plan_config = _cfg(PlanConfig, plans)
-        self.camera_config = _cfg(CameraConfig, camera)
-        self.fault_limits = _cfg(FaultLimits, faults)
-        self.settle = _cfg(SettleConfig, settle)
-        self.generation = _cfg(GenerationConfig, generation)
+        self.world = SimWorld(_cfg(WorldConfig, world, ("world",)))
+        self.kin = DualArm(_cfg(KinematicsConfig, kinematics, ("kinematics",)))
+        self.plan_config = _cfg(PlanConfig, plans, ("plans",))
+        self.camera_config = _cfg(CameraConfig, camera, ("camera",))
+        self.fault_limits = _cfg(FaultLimits, faults, ("faults",))
+        self.settle = _cfg(SettleConfig, settle, ("settle",))
+        self.generation = _cfg(GenerationConfig, generation, ("generation",))
         self.monitor = ClothMonitor(self)
         self.log: Any = None
         self._clock = 0.0
@@ -155,6 +151,26 @@ class SimBackend:
         self.pending_references: dict[tuple, Any] = {}  # reference.Prefetch by cache key
         self._reset_hooks: list[Any] = []
         self._solved: tuple | None = None  # the last (state stamp, _solve result)
+
+    @classmethod
+    def check_settings(cls, settings: dict[str, Any]) -> None:
+        """Refuse what the constructor would, without building anything (no physics client,
+        no arms): every name, nested ones included, and the values it checks. Raises
+        :class:`~funnels.robots.base.SettingError` naming the setting; the CLI turns that
+        into the config file's line."""
+        known = _setting_names()
+        for key in settings:
+            if key not in known:
+                raise SettingError((key,), f"backend 'sim' has no setting '{key}'", known=known)
+        defaults = {n: p.default for n, p in inspect.signature(cls.__init__).parameters.items()}
+        given = {k: settings.get(k, defaults[k])
+                 for k in ("pick_place_substeps", "dual_pick_place_substeps", "dual_pick_place_coarse_phases")}
+        _check_values(**given)
+        hints = typing.get_type_hints(cls.__init__)
+        for key, value in settings.items():
+            sub = _dataclass_in(hints.get(key))
+            if sub is not None and value is not None:
+                _cfg(sub, value, (key,))
 
     # ------------------------------------------------------------------- protocol
     def time(self) -> float:
@@ -480,20 +496,46 @@ class SimBackend:
             self._log_state(motion.joint_positions())
 
 
-def _cfg(cls, value):
-    """A sub-config from None (defaults), a dict of fields, or an instance."""
+def _cfg(cls, value, path: tuple[str, ...] = ()):
+    """A sub-config from None (defaults), a dict of fields, or an instance; nested
+    sub-configs (world.material, world.board) arrive as dicts from YAML too. The one walk of
+    the settings: :meth:`SimBackend.check_settings` builds them the same way to check them."""
     if value is None:
         return cls()
     if isinstance(value, cls):
         return value
-    if isinstance(value, dict):
-        # Nested sub-configs (world.material, world.board) arrive as dicts from YAML too.
-        hints = typing.get_type_hints(cls)
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(value) - fields)
-        if unknown:
-            raise TypeError(f"{cls.__name__} has no field(s) {', '.join(unknown)} (known: {', '.join(sorted(fields))})")
-        return cls(**{k: _cfg(hints[k], v) if dataclasses.is_dataclass(hints[k]) and isinstance(v, dict) else v
-                      for k, v in value.items()})
-    raise TypeError(f"expected {cls.__name__} or dict, got {type(value).__name__}")
+    if not isinstance(value, dict):
+        raise SettingError(path, f"'{'.'.join(path)}': expected a mapping of {cls.__name__} settings, "
+                                 f"got {type(value).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    for key in value:
+        if key not in fields:
+            raise SettingError((*path, key), f"'{'.'.join(path)}' has no setting '{key}'", known=fields)
+    return cls(**{k: _cfg(hints[k], v, (*path, k)) if dataclasses.is_dataclass(hints[k]) else v
+                  for k, v in value.items()})
 
+
+def _dataclass_in(annotation: Any) -> Any:
+    """The dataclass an annotation such as ``WorldConfig | dict | None`` names, if any."""
+    for t in (annotation, *typing.get_args(annotation)):
+        if isinstance(t, type) and dataclasses.is_dataclass(t):
+            return t
+    return None
+
+
+def _setting_names() -> set[str]:
+    return {n for n in inspect.signature(SimBackend.__init__).parameters if n not in ("self", "unknown")}
+
+
+def _check_values(pick_place_substeps: Any, dual_pick_place_substeps: Any, dual_pick_place_coarse_phases: Any) -> None:
+    for name, value in (("pick_place_substeps", pick_place_substeps),
+                        ("dual_pick_place_substeps", dual_pick_place_substeps)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise SettingError((name,), f"'{name}': expected a whole number >= 1, got {value!r}")
+    phases = dual_pick_place_coarse_phases
+    if isinstance(phases, str) or not isinstance(phases, (list, tuple, set, frozenset)) \
+            or set(phases) - set(PICK_PLACE_PHASES):
+        raise SettingError(("dual_pick_place_coarse_phases",),
+                           f"'dual_pick_place_coarse_phases': expected a list of pick&place phases "
+                           f"({', '.join(PICK_PLACE_PHASES)}), got {phases!r}")
