@@ -16,11 +16,12 @@ release line towards ``direction`` (measured in the sim).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Action, DualPickPlace, Fling, Home, IronStroke, PickPlace, unit
+from .base import Action, DualPickPlace, Fling, Home, IronStroke, PickPlace, SettingError, unit
 
 ARMS = ("left", "right")
 
@@ -47,6 +48,13 @@ class PlanConfig:
         iron_speed: EE speed along an ironing stroke.
         iron_height: EE height above the iron's sole (the iron's height).
         grasp_dwell: time spent closed at the grasp point before lifting.
+        fold_carry_profile: how a two-arm pick&place (a fold) moves while holding:
+            ``"smooth"``, lift, carry and lower each from rest to rest, peaking at the
+            speed (mean 1/1.5 of it); ``"cruise"``, one move through the two corners
+            (rounded, ``fold_carry_blend``) at the speed after a ``fold_carry_ramp``
+            start, the way a robot's blended linear moves go: about 0.7x the time held.
+        fold_carry_blend: corner radius of the cruise (m), at most half either side.
+        fold_carry_ramp: the cruise's time from rest to its speed and back (s).
     """
 
     travel_speed: float = 0.6
@@ -67,6 +75,15 @@ class PlanConfig:
     iron_height: float = 0.06
     grasp_dwell: float = 0.05
     min_segment_time: float = 0.05
+    fold_carry_profile: str = "smooth"
+    fold_carry_blend: float = 0.04
+    fold_carry_ramp: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.fold_carry_profile not in ("smooth", "cruise"):
+            raise SettingError(("fold_carry_profile",), f"expected 'smooth' or 'cruise', got {self.fold_carry_profile!r}")
+        if not self.fold_carry_ramp > 0:
+            raise SettingError(("fold_carry_ramp",), f"expected a time > 0 (s), got {self.fold_carry_ramp!r}")
 
 
 @dataclass(frozen=True)
@@ -229,7 +246,7 @@ PICK_PLACE_PHASES = ("approach", "descend", "grasp", "lift", "carry", "lower", "
 
 
 def _pick_and_place(b: _Builder, moves: dict[str, tuple[np.ndarray, np.ndarray]], lift: float,
-                    carry_speed: float) -> None:
+                    carry_speed: float, cruise: bool = False) -> None:
     cfg = b.cfg
     up = np.array([0.0, 0.0, 1.0])
     b.move({a: pk + up * cfg.approach for a, (pk, _) in moves.items()}, phase="approach")
@@ -237,13 +254,91 @@ def _pick_and_place(b: _Builder, moves: dict[str, tuple[np.ndarray, np.ndarray]]
     for a, (pk, _) in moves.items():
         b.grip(a, True, pk)
     b.wait(cfg.grasp_dwell, phase="grasp")
-    b.move({a: pk + up * lift for a, (pk, _) in moves.items()}, speed=carry_speed, phase="lift")
-    b.move({a: pl + up * lift for a, (_, pl) in moves.items()}, speed=carry_speed, phase="carry")
-    b.move({a: pl + up * cfg.release_height for a, (_, pl) in moves.items()}, speed=carry_speed, phase="lower")
+    corners = {a: [pk + up * lift, pl + up * lift, pl + up * cfg.release_height] for a, (pk, pl) in moves.items()}
+    if cruise:
+        _cruise(b, corners, carry_speed, ("lift", "carry", "lower"))
+    else:
+        for k, phase in enumerate(("lift", "carry", "lower")):
+            b.move({a: c[k] for a, c in corners.items()}, speed=carry_speed, phase=phase)
     for a in moves:
         b.grip(a, False)
     b.wait(cfg.grasp_dwell, phase="release")
     b.move({a: b.pos(a) + up * cfg.approach for a in moves}, phase="retreat")
+
+
+def _cruise(b: _Builder, corners: dict[str, list[np.ndarray]], speed: float, phases: tuple[str, ...],
+            dt: float = 0.02) -> None:
+    """The arms from where they are through ``corners`` in one move: each arm's polyline
+    with its corners rounded (quadratic Bezier, ``fold_carry_blend``), timed by a
+    trapezoidal speed profile along the longest arm's arc (the others keep the same fraction
+    of theirs), sampled every ``dt`` as linear segments. A robot's blended linear moves
+    (moveL with a blend radius) go the same way; by hand because neither pinocchio nor
+    numpy times a path."""
+    cfg = b.cfg
+    curves, lengths, marks = {}, {}, {}
+    for a, pts in corners.items():
+        poly = [b.pos(a), *[np.asarray(p, dtype=np.float64) for p in pts]]
+        dense = [poly[0]]
+        ends = []  # arc index where each straight piece ends (phase boundaries)
+        for k in range(1, len(poly)):
+            p0, p1 = dense[-1], poly[k]
+            if k < len(poly) - 1:  # round the corner at p1
+                r = min(cfg.fold_carry_blend, 0.5 * np.linalg.norm(poly[k] - poly[k - 1]),
+                        0.5 * np.linalg.norm(poly[k + 1] - poly[k]))
+                u_in, u_out = _direction(poly[k] - poly[k - 1]), _direction(poly[k + 1] - poly[k])
+                a0, a1 = p1 - u_in * r, p1 + u_out * r
+                dense += list(np.linspace(p0, a0, 20)[1:])
+                ends.append(len(dense) + 9)  # the corner's middle
+                w = np.linspace(0.0, 1.0, 21)[1:, None]
+                dense += list((1 - w) ** 2 * a0 + 2 * w * (1 - w) * p1 + w ** 2 * a1)
+            else:
+                dense += list(np.linspace(p0, p1, 20)[1:])
+                ends.append(len(dense) - 1)
+        dense = np.array(dense)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+        curves[a], lengths[a], marks[a] = (dense, arc), arc[-1], [arc[min(e, len(arc) - 1)] for e in ends]
+    longest = max(lengths, key=lengths.get)
+    total, v, ramp = lengths[longest], speed, cfg.fold_carry_ramp
+    if total < v * ramp:  # too short to reach the speed: a triangle
+        ramp = math.sqrt(total * ramp / v)
+        v = total / ramp
+    duration = max(total / v + ramp, cfg.min_segment_time)
+
+    def travelled(t: float) -> float:  # along the longest arc, trapezoidal speed
+        acc = v / ramp
+        if t < ramp:
+            return 0.5 * acc * t * t
+        if t > duration - ramp:
+            return total - 0.5 * acc * (duration - t) ** 2
+        return 0.5 * v * ramp + v * (t - ramp)
+
+    t0 = b.t
+    times = [*np.arange(dt, duration, dt), duration]
+    for t in times:
+        f = min(travelled(t) / total, 1.0) if total > 0 else 1.0
+        for a in ARMS:
+            if a in curves:
+                dense, arc = curves[a]
+                p = np.array([np.interp(f * lengths[a], arc, dense[:, j]) for j in range(3)])
+            else:
+                p = b.pos(a)
+            b.paths[a].add(t0 + t, p, "linear")
+    start = t0
+    for phase, mark in zip(phases, marks[longest]):
+        # the time the longest arm passes the mark, from the profile (bisection)
+        lo, hi = 0.0, duration
+        for _ in range(40):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if travelled(mid) < mark else (lo, mid)
+        end = t0 + hi if phase != phases[-1] else t0 + duration
+        b.phases.append((start, end, phase))
+        start = end
+    b.t = t0 + duration
+
+
+def _direction(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-9 else np.zeros(3)
 
 
 def plan_pick_place(a: PickPlace, start, home, cfg: PlanConfig, *, arm: str) -> Plan:
@@ -260,7 +355,7 @@ def plan_dual_pick_place(a: DualPickPlace, start, home, cfg: PlanConfig) -> Plan
     """Both arms pick and place at once (a fold)."""
     b = _Builder(start, cfg)
     _pick_and_place(b, {"left": (_p(a.left[0]), _p(a.left[1])), "right": (_p(a.right[0]), _p(a.right[1]))}, a.lift,
-                    cfg.carry_speed if a.speed is None else a.speed)
+                    cfg.carry_speed if a.speed is None else a.speed, cruise=cfg.fold_carry_profile == "cruise")
     b.move(home, phase="home")
     return b.build(a)
 

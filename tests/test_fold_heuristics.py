@@ -173,3 +173,37 @@ def test_a_folds_speed_sets_its_held_phases_only(tmp_path: Path) -> None:
     assert fast["approach"] == pytest.approx(slow["approach"])  # free moves: travel_speed
     drag = replace(fold, speed=None)
     assert phases(drag, carry_speed=2 * FOLD_SPEED)["carry"] == pytest.approx(fast["carry"])
+
+
+def test_a_cruising_fold_holds_the_cloth_shorter_along_the_same_corners() -> None:
+    """``fold_carry_profile: cruise``: the held part of a fold is one move through rounded
+    corners at the fold's speed, so it takes about 0.7x the time of three moves each from
+    rest to rest; it never goes faster than that speed, passes within the blend radius of
+    each corner, lets go where the smooth fold does, and keeps its phases in order."""
+    from funnels.robots.base import DualPickPlace, SettingError
+    from funnels.robots.plans import PlanConfig, plan_action
+
+    start = home = {"left": np.array([-0.3, 0.0, 0.3]), "right": np.array([0.3, 0.0, 0.3])}
+    fold = DualPickPlace(left=((-0.2, 0.3, 0.0), (-0.2, -0.25, 0.0)), right=((0.2, 0.3, 0.0), (0.2, -0.25, 0.0)),
+                         lift=0.12, speed=0.3)
+    smooth = plan_action(fold, start, home, PlanConfig())
+    cruise = plan_action(fold, start, home, PlanConfig(fold_carry_profile="cruise", fold_carry_blend=0.04))
+
+    def held(plan) -> tuple[float, float]:
+        spans = {name: (t0, t1) for t0, t1, name in plan.phases}
+        assert [n for _, _, n in plan.phases].index("lift") + 2 == [n for _, _, n in plan.phases].index("lower")
+        return spans["lift"][0], spans["lower"][1]
+
+    (s0, s1), (c0, c1) = held(smooth), held(cruise)
+    assert 0.6 < (c1 - c0) / (s1 - s0) < 0.8
+    ts = np.arange(c0, c1, 1 / 480)
+    path = np.array([cruise.positions(t)["left"] for t in ts])
+    speed = np.linalg.norm(np.diff(path, axis=0), axis=1) * 480
+    assert speed.max() <= 0.3 + 1e-6
+    for corner in ((-0.2, 0.3, 0.12), (-0.2, -0.25, 0.12)):
+        assert np.linalg.norm(path - corner, axis=1).min() < 0.04
+    np.testing.assert_allclose(cruise.positions(c1)["left"], smooth.positions(s1)["left"], atol=1e-9)
+    release = [e for e in cruise.events if not e.close]
+    assert all(abs(e.t - c1) < 1e-9 for e in release)
+    with pytest.raises(SettingError, match="'smooth' or 'cruise'"):
+        PlanConfig(fold_carry_profile="fast")

@@ -512,8 +512,14 @@ def _cfg(cls, value, path: tuple[str, ...] = ()):
     for key in value:
         if key not in fields:
             raise SettingError((*path, key), f"'{'.'.join(path)}' has no setting '{key}'", known=fields)
-    return cls(**{k: _cfg(hints[k], v, (*path, k)) if dataclasses.is_dataclass(hints[k]) else v
-                  for k, v in value.items()})
+    try:
+        return cls(**{k: _cfg(hints[k], v, (*path, k)) if dataclasses.is_dataclass(hints[k]) else v
+                      for k, v in value.items()})
+    except SettingError as exc:
+        if exc.path[:len(path)] == path and len(exc.path) > len(path):
+            raise  # from a nested one, already named in full
+        where = (*path, *exc.path)
+        raise SettingError(where, f"'{'.'.join(where)}': {exc}") from None
 
 
 def _dataclass_in(annotation: Any) -> Any:
