@@ -132,6 +132,36 @@ def test_motions_run_to_success_on_simulated_arms(sim) -> None:
     assert grips == [True, False, True, False]  # fold: grasp, release; fling: grasp, release
 
 
+def test_a_cruising_fold_is_one_blended_move_on_the_arms(tmp_path: Path) -> None:
+    """``fold_carry_profile: cruise`` samples the held part densely: on the UR5s that is one
+    moveL path per arm from the grasp to the release, blended throughout (each blend
+    within half its segments, as the controller demands), and it runs."""
+    from funnels.robots.plans import PlanConfig
+    from funnels.robots.ur5.backend import GripperStep, MoveStep
+
+    clock = FakeClock()
+    with UR5Backend(calibrated_config(tmp_path), clock=clock,
+                    plan_config=PlanConfig(fold_carry_profile="cruise")) as b:
+        fold = DualPickPlace(left=((-0.2, 0.1, 0.01), (-0.2, -0.1, 0.01)), right=((0.2, 0.1, 0.01), (0.2, -0.1, 0.01)),
+                             lift=0.1, speed=0.3)
+        m = b.start(fold)
+        assert run(m, clock) is MotionStatus.SUCCESS, m.reason
+        steps = b.last_steps
+        grips = [i for i, s in enumerate(steps) if isinstance(s, GripperStep)]
+        between = [s for s in steps[grips[0] + 1:grips[1]] if isinstance(s, MoveStep)]
+        assert len(between) == 1  # grasp to release: lift, carry and lower in one move
+        held = between[0]
+        for wps in held.paths.values():
+            assert len(wps) > 20 and all(w.blend > 0 for w in wps[:-1]) and wps[-1].blend == 0.0
+        for d in b.drivers.values():
+            for c in d.commands:
+                if c[0] == "move_path":
+                    pos = [np.asarray(w.pose[:3]) for w in c[1]]
+                    for k in range(1, len(pos) - 1):
+                        assert c[1][k].blend <= 0.5 * min(np.linalg.norm(pos[k] - pos[k - 1]),
+                                                          np.linalg.norm(pos[k + 1] - pos[k])) + 1e-12
+
+
 def test_lost_connection_mid_motion_fails_and_stops_the_other_arm(tmp_path: Path) -> None:
     cfg = calibrated_config(tmp_path, edit=lambda d: d["arms"]["left"]["driver"].update(drop_connection_after=1.5))
     clock = FakeClock()
