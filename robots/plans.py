@@ -49,10 +49,12 @@ class PlanConfig:
         iron_height: EE height above the iron's sole (the iron's height).
         grasp_dwell: time spent closed at the grasp point before lifting.
         fold_carry_profile: how a two-arm pick&place (a fold) moves while holding:
-            ``"smooth"``, lift, carry and lower each from rest to rest, peaking at the
-            speed (mean 1/1.5 of it); ``"cruise"``, one move through the two corners
-            (rounded, ``fold_carry_blend``) at the speed after a ``fold_carry_ramp``
-            start, the way a robot's blended linear moves go: about 0.7x the time held.
+            ``"cruise"``, one move through the two corners (rounded, ``fold_carry_blend``)
+            at the speed after a ``fold_carry_ramp`` start, the way a robot's blended
+            linear moves go; ``"smooth"``, lift, carry and lower each from rest to rest,
+            peaking at the speed (mean 1/1.5 of it). On 16 funnelled hard shirts side by
+            side both folded 15 (mean R_unf 0.093 / 0.096) and the cruise took 0.75x the
+            physics steps (bench/fold_speed.py, session 23).
         fold_carry_blend: corner radius of the cruise (m), at most half either side.
         fold_carry_ramp: the cruise's time from rest to its speed and back (s).
     """
@@ -75,7 +77,7 @@ class PlanConfig:
     iron_height: float = 0.06
     grasp_dwell: float = 0.05
     min_segment_time: float = 0.05
-    fold_carry_profile: str = "smooth"
+    fold_carry_profile: str = "cruise"
     fold_carry_blend: float = 0.04
     fold_carry_ramp: float = 0.2
 

@@ -158,8 +158,8 @@ def test_a_folds_speed_sets_its_held_phases_only(tmp_path: Path) -> None:
 
     start = home = {"left": np.array([-0.3, 0.0, 0.3]), "right": np.array([0.3, 0.0, 0.3])}
 
-    def phases(action, **cfg) -> dict[str, float]:
-        plan = plan_action(action, start, home, PlanConfig(**cfg))
+    def phases(action, **cfg) -> dict[str, float]:  # three moves from rest to rest: durations scale
+        plan = plan_action(action, start, home, PlanConfig(fold_carry_profile="smooth", **cfg))
         return {name: t1 - t0 for t0, t1, name in plan.phases}
 
     result, backend = run(tmp_path, "fold_half", SHIRT)  # the default speed
