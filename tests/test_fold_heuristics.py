@@ -186,7 +186,7 @@ def test_a_cruising_fold_holds_the_cloth_shorter_along_the_same_corners() -> Non
     start = home = {"left": np.array([-0.3, 0.0, 0.3]), "right": np.array([0.3, 0.0, 0.3])}
     fold = DualPickPlace(left=((-0.2, 0.3, 0.0), (-0.2, -0.25, 0.0)), right=((0.2, 0.3, 0.0), (0.2, -0.25, 0.0)),
                          lift=0.12, speed=0.3)
-    smooth = plan_action(fold, start, home, PlanConfig())
+    smooth = plan_action(fold, start, home, PlanConfig(fold_carry_profile="smooth"))
     cruise = plan_action(fold, start, home, PlanConfig(fold_carry_profile="cruise", fold_carry_blend=0.04))
 
     def held(plan) -> tuple[float, float]:
