@@ -301,6 +301,10 @@ def _cruise(b: _Builder, corners: dict[str, list[np.ndarray]], speed: float, pha
         curves[a], lengths[a], marks[a] = (dense, arc), arc[-1], [arc[min(e, len(arc) - 1)] for e in ends]
     longest = max(lengths, key=lengths.get)
     total, v, ramp = lengths[longest], speed, cfg.fold_carry_ramp
+    if total < 1e-6:  # nothing to move (a zero lift onto the pick point): hold still
+        for phase in phases:
+            b.wait(cfg.min_segment_time, phase=phase)
+        return
     if total < v * ramp:  # too short to reach the speed: a triangle
         ramp = math.sqrt(total * ramp / v)
         v = total / ramp
@@ -317,7 +321,7 @@ def _cruise(b: _Builder, corners: dict[str, list[np.ndarray]], speed: float, pha
     t0 = b.t
     times = [*np.arange(dt, duration, dt), duration]
     for t in times:
-        f = min(travelled(t) / total, 1.0) if total > 0 else 1.0
+        f = min(travelled(t) / total, 1.0)
         for a in ARMS:
             if a in curves:
                 dense, arc = curves[a]
