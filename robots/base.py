@@ -281,9 +281,6 @@ class NullBackend:
         pass
 
 
-# --------------------------------------------------------------------------- registry
-BackendFactory = Callable[..., Backend]
-# name -> "module:attribute", imported only when chosen (pybullet and ur_rtde are heavy).
 class SettingError(ValueError):
     """A backend setting refused before anything is built: ``path`` names it (``("world",
     "material", "friction")``), so a config file's reader can point at its line; ``known``,
@@ -295,6 +292,9 @@ class SettingError(ValueError):
         self.known = known
 
 
+# --------------------------------------------------------------------------- registry
+BackendFactory = Callable[..., Backend]
+# name -> "module:attribute", imported only when chosen (pybullet and ur_rtde are heavy).
 _BACKENDS: dict[str, str | BackendFactory] = {
     "null": NullBackend,
     "sim": "funnels.robots.sim.backend:SimBackend",

@@ -194,7 +194,6 @@ class SimMotion:
         self.missed: list[str] = []
         self.recovered: list[str] = []  # faults undone and gone on from (FaultLimits, _lift_sunk_vertices)
         self._touched = False  # a gripper has closed on the cloth in this motion
-        self._lifted = False  # this motion has already lifted sunk vertices once
         self._release_recoveries = 0
         self.ticks = 0
         self.steps = 0
@@ -266,7 +265,7 @@ class SimMotion:
             w.step(1 if coarse else self.substeps)
             self.physics_steps += 1
             fault = b.monitor.after_step(w.vertices())
-            if fault and not self._touched and not self._lifted and self._lift_sunk_vertices(fault):
+            if fault and not self._touched and self._lift_sunk_vertices(fault):
                 fault = None  # going on from the lifted state
             if (fault and fault.blew_up and self._hands_off()
                     and self._release_recoveries < b.fault_limits.recoveries_after_release):
@@ -298,13 +297,13 @@ class SimMotion:
         threw other vertices 0.2-0.5 m in its first step (fold table task 26: every later
         action from that state failed the same way). Go on from the state the motion
         started in with those vertices on the table top (``SimWorld.out_of_solids``); True
-        when there were any. Only here, not at every load: lifting them at every load
-        changed every task and folded 13 of 21 against 18 (session 22)."""
+        when there were any (so once: the state gone on from has none). Only here, not at
+        every load: lifting them at every load changed every task and folded 13 of 21
+        against 18 (session 22)."""
         lifted = self.b.world.out_of_solids(self.start_positions)
         n = int(np.any(lifted != self.start_positions, axis=1).sum())
         if n == 0:
             return False
-        self._lifted = True
         self.recovered.append(f"{fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}) before any grasp: "
                               f"went on with {n} vertices inside the table lifted onto it")
         self.start_positions = lifted

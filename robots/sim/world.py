@@ -94,7 +94,8 @@ class WorldConfig:
         lift_out_of_solids: put vertices left inside the table or board on its top
             whenever the world is rebuilt (``out_of_solids``). Off: it cured fold table
             task 26, whose state threw vertices at every rebuild, but that table's first
-            21 tasks then folded 13 times against 18 without it (session 22).
+            21 tasks then folded 13 times against 18 without it (session 22). A motion
+            lifts them itself when such a state faults (``SimMotion._lift_sunk_vertices``).
     """
 
     time_step: float = 1.0 / 240.0
