@@ -301,6 +301,9 @@ def test_backend_config_errors_point_at_the_line(tmp_path: Path, capsys) -> None
             ("dual_pick_place_coarse_phases: [lift, carying]\n", "1:32",
              "'dual_pick_place_coarse_phases': expected a list of pick&place phases"),
             ("world:\n  material: 0.5\n", "2:13", "'world.material': expected a mapping of Material settings, got float"),
+            ("world:\n  time_step: fast\n", "2:14", "'world.time_step': expected a number, got 'fast'"),
+            ("world:\n  time_step: 0.01\n", "2:14", "'world.time_step': expected a step in (0, 1/240] s"),
+            ("world: {table_half: 0.8}\n", "1:21", "'world.table_half': expected 2 numbers, got 0.8"),
             ("wrld: {}\n", "1:1", "backend 'sim' has no setting 'wrld' (did you mean 'world'?)")):
         with pytest.raises(TreeError) as err:
             load_backend_config(write(tmp_path, text, "values.yaml"), "sim")

@@ -15,11 +15,13 @@ board's colour, in the ironing scene).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import typing
 from typing import Any
 
 import numpy as np
+import pydantic
 
 from ..base import (
     Action,
@@ -513,13 +515,37 @@ def _cfg(cls, value, path: tuple[str, ...] = ()):
         if key not in fields:
             raise SettingError((*path, key), f"'{'.'.join(path)}' has no setting '{key}'", known=fields)
     try:
-        return cls(**{k: _cfg(hints[k], v, (*path, k)) if dataclasses.is_dataclass(hints[k]) else v
-                      for k, v in value.items()})
+        return cls(**{k: _cfg(hints[k], v, (*path, k)) if dataclasses.is_dataclass(hints[k])
+                      else _typed(hints[k], v, (*path, k)) for k, v in value.items()})
     except SettingError as exc:
         if exc.path[:len(path)] == path and len(exc.path) > len(path):
             raise  # from a nested one, already named in full
         where = (*path, *exc.path)
         raise SettingError(where, f"'{'.'.join(where)}': {exc}") from None
+
+
+def _typed(annotation: Any, value: Any, path: tuple[str, ...]) -> Any:
+    """``value`` as the field's type says (pydantic's lax rules: 1 for 1.0, a list for a
+    tuple), or a SettingError naming the field, the type and what was found."""
+    try:
+        return _adapter(annotation).validate_python(value)
+    except pydantic.ValidationError as exc:
+        name = ".".join(path)
+        raise SettingError(path, f"'{name}': expected {_type_name(annotation)}, got {value!r} "
+                                 f"({exc.errors()[0]['msg'].lower()})") from None
+
+
+@functools.cache
+def _adapter(annotation: Any) -> pydantic.TypeAdapter:
+    return pydantic.TypeAdapter(annotation)
+
+
+def _type_name(annotation: Any) -> str:
+    args = typing.get_args(annotation)
+    if typing.get_origin(annotation) is tuple and args and args[-1] is not Ellipsis:
+        return f"{len(args)} numbers" if all(a in (int, float) for a in args) else f"a tuple of {len(args)}"
+    return {float: "a number", int: "a whole number", bool: "true or false", str: "a string"}.get(
+        annotation, str(annotation).replace("typing.", ""))
 
 
 def _dataclass_in(annotation: Any) -> Any:

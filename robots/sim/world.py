@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..base import SettingError
 from .garments import Garment
 
 
@@ -108,6 +109,14 @@ class WorldConfig:
     table_thickness: float = 1.0
     table_friction: float = 1.25
     lift_out_of_solids: bool = False
+
+    def __post_init__(self) -> None:
+        if not 0 < self.time_step <= 1.0 / 240.0:
+            raise SettingError(("time_step",), f"expected a step in (0, 1/240] s (larger explodes), "
+                                               f"got {self.time_step!r}")
+        for name in ("table_half", "iron_size"):
+            if any(not v > 0 for v in getattr(self, name)):
+                raise SettingError((name,), f"expected sizes > 0 (m), got {getattr(self, name)!r}")
 
 
 class SimWorld:
