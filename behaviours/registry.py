@@ -36,6 +36,7 @@ BUILTIN_MODULES: list[str] = [
     "funnels.skills.canonicalize",
     "funnels.skills.fold",
     "funnels.skills.iron",
+    "funnels.skills.slide",
     "funnels.skills.episode",
     "funnels.skills.keypoints",
 ]

@@ -551,3 +551,79 @@ def test_ironing_without_a_board_says_where_to_give_one(tmp_path: Path) -> None:
     result = runner.run(load_tree(path), NullBackend(), NullLog())
     assert result.status == "FAILURE"
     assert "has no ironing board of its own: give iron_side a 'board'" in result.reason
+
+
+def _slide_laid_out_shirt() -> dict:
+    """A canonical shirt laid 15 cm right of centre, slid 30 cm left by the tree node (run
+    in a fresh process, as the ironing stroke test is: see there)."""
+    import tempfile
+
+    from funnels.perception.reward import rewards
+    from funnels.robots.sim.backend import SimBackend
+    from funnels.robots.sim.tasks import make_task, place
+
+    b = SimBackend(image_size=128)
+    started: list = []
+    start_motion = b.start
+    b.start = lambda action: (started.append(action), start_motion(action))[1]
+    try:
+        b.reset(make_task("shirt", "canonical", 0, 0, world=b.world, vertex_budget=240))
+        goal = b.task.goal_canonical
+        b.restore_state(place(goal, (0.15, 0.0, 0.0)))
+        b.bring_to_rest()
+        before = b.world.vertices().copy()
+        with tempfile.TemporaryDirectory() as folder:
+            path = tree(Path(folder), """
+                name: t
+                root: {slide_garment: {offset: [-0.30, 0.0]}}
+            """)
+            result = runner.run(load_tree(path), b, NullLog())
+        after = b.world.vertices()
+        fit = rewards(after, place(goal, (-0.15, 0.0, 0.0)), canonical=goal)
+        slid = before.copy()
+        slid[:, 0] -= 0.30
+        return dict(status=result.status, reason=result.reason, action=started[0],
+                    moved=(after[:, :2].mean(0) - before[:, :2].mean(0)).tolist(),
+                    off_rigid=float(np.linalg.norm(after[:, :2] - slid[:, :2], axis=1).mean()),
+                    mirrored=bool(fit.mirrored), r_ca=float(fit.r_ca), centre_before=float(before[:, 0].mean()))
+    finally:
+        b.close()
+
+
+def test_a_slid_garment_moves_whole_and_stays_the_right_way_up() -> None:
+    """What iron_shirt.yaml relies on to lay the shirt's other half on the board: the slide
+    takes the cloth across its centre, carries the body with it, and does not turn it over."""
+    import multiprocessing
+
+    from funnels.robots.base import DualPickPlace
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        r = pool.apply(_slide_laid_out_shirt)
+    assert r["status"] == "SUCCESS", r["reason"]
+    a = r["action"]
+    assert isinstance(a, DualPickPlace) and a.lift == pytest.approx(0.15)
+    for pick, place in (a.left, a.right):  # each grasp carried by the offset, onto the table
+        assert np.allclose(np.subtract(place[:2], pick[:2]), (-0.30, 0.0)) and place[2] == 0.0
+    # Grasped across the slide (along y here), 2 x 13 cm apart, 10 cm ahead of the cloth's centre.
+    assert abs(a.left[0][0] - a.right[0][0]) < 0.03
+    assert (a.left[0][0] + a.right[0][0]) / 2 == pytest.approx(r["centre_before"] - 0.10, abs=0.02)
+    assert abs(a.left[0][1] - a.right[0][1]) == pytest.approx(0.26, abs=0.03)
+    dx, dy = r["moved"]
+    assert -0.32 < dx < -0.26 and abs(dy) < 0.03, r["moved"]
+    # Its shape kept: the mean vertex within 5 cm of the start slid rigidly (13 cm when grasped
+    # on the centre line at a 6 cm lift, the trailing half folded over).
+    assert r["off_rigid"] < 0.05
+    assert not r["mirrored"] and r["r_ca"] < 0.08  # 0.19 folded over
+
+
+@pytest.mark.parametrize("offset, message", [
+    ("[0.0, 0.0]", "offset [0.0, 0.0] is no slide (under 1 mm)"),
+    ("[-0.3, 0.0]", "no cloth in view"),
+])
+def test_a_slide_it_cannot_plan_fails_saying_why(tmp_path: Path, offset: str, message: str) -> None:
+    path = tree(tmp_path, f"""
+        name: t
+        root: {{slide_garment: {{offset: {offset}}}}}
+    """)
+    result = runner.run(load_tree(path), NullBackend(), NullLog())
+    assert result.status == "FAILURE" and message in result.reason, result.reason
