@@ -3,7 +3,7 @@
 For N hard shirt tasks of the test split (generated in the ironing scene from seeds
 0..N-1, one fresh process each: pybullet's process-wide state changes later results),
 it runs the shipped tree unchanged on the sim and reports per task the tree's status,
-the two funnels' IoU, and ``ironed.left`` / ``ironed.right``: the most of each of the
+the funnel's IoU, and ``ironed.left`` / ``ironed.right``: the most of each of the
 cloth's own halves that lay flat on the board in any stroke (skills/iron.py). For scale,
 the task's canonical shirt laid exactly at the two targets scores about 0.9 each.
 
@@ -47,7 +47,7 @@ def one_task(seed: int) -> dict:
         backend.close()
     return dict(seed=seed, status=result.status, reason=result.reason, wall_s=round(time.monotonic() - start, 1),
                 sim_s=round(result.sim_time, 1), **{k: result.report.get(k) for k in
-                                                     ("ironed.left", "ironed.right", "funnel_left.iou", "funnel_right.iou")})
+                                                     ("ironed.left", "ironed.right", "funnel_left.iou")})
 
 
 def safe_task(seed: int) -> dict:
@@ -121,7 +121,7 @@ def main() -> int:
     except KeyboardInterrupt:
         print(f"interrupted; {len(rows)} rows kept in {rows_path}", file=sys.stderr)
     rows = sorted((r for r in rows if r["seed"] in seeds), key=lambda r: r["seed"])
-    cols = ("seed", "status", "funnel_left.iou", "ironed.left", "funnel_right.iou", "ironed.right", "wall_s")
+    cols = ("seed", "status", "funnel_left.iou", "ironed.left", "ironed.right", "wall_s")
     print(" | ".join(cols))
     for r in rows:
         print(" | ".join(fmt(r.get(c)) for c in cols))
