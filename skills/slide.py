@@ -16,6 +16,7 @@ canonical), so ``iron_shirt.yaml`` slides the shirt to lay its other half on the
 from __future__ import annotations
 
 import numpy as np
+from py_trees.common import Status
 from pydantic import BaseModel, ConfigDict, Field
 
 from funnels.behaviours.behaviour import SkillError
@@ -60,14 +61,59 @@ def plan_slide(obs: Observation, offset: np.ndarray, *, spread: float, lead: flo
     return dual(*((m, np.r_[m[:2] + offset, 0.0]) for m in moved), lift)
 
 
+MAX_MOVES = 4  # a slide the arms can only make in parts: 1/2, 1/4, ... of what is left
+
+
+def candidates(p: SlideParams) -> list[tuple[float, float, float]]:
+    """(part of the offset, lead, lift) in order of preference: the whole slide with the
+    grasps as measured best, then nearer the centre and lower (an arm at the edge of its
+    reach, a path through an IK branch change), then half the slide (the rest follows)."""
+    grasps = [(p.lead, p.lift), (p.lead / 2, p.lift), (p.lead, min(p.lift, 0.10)), (0.0, min(p.lift, 0.10))]
+    unique = list(dict.fromkeys(grasps))
+    return [(part, lead, lift) for part in (1.0, 0.5) for lead, lift in unique]
+
+
 @register("slide_garment", params=SlideParams)
 class SlideGarment(ActionSkill):
     """Slide the garment across the table by an offset, keeping its shape and which side is up."""
 
-    def plan(self) -> DualPickPlace:
-        p: SlideParams = self.params  # type: ignore[assignment]
+    def on_initialise(self) -> None:
         offset = np.asarray(self.read("offset"), dtype=np.float64)
         if offset.shape != (2,) or not np.all(np.isfinite(offset)):
             raise SkillError(f"{self.name}: offset must be two finite numbers (x, y in m), found {offset.tolist()}")
-        return plan_slide(self.backend.observe(), offset, spread=p.spread, lead=p.lead, lift=p.lift, inset=p.inset,
-                          who=self.name)
+        self.remaining = offset
+        self.moves = 0
+        super().on_initialise()
+
+    def plan(self) -> DualPickPlace:
+        """The first candidate the backend's dry run passes (without one, the first: the
+        backend then says why it cannot)."""
+        p: SlideParams = self.params  # type: ignore[assignment]
+        obs = self.backend.observe()
+        feasible = getattr(self.backend, "check", None)
+        first = None
+        for part, lead, lift in candidates(p):
+            action = plan_slide(obs, self.remaining * part, spread=p.spread, lead=lead, lift=lift, inset=p.inset,
+                                who=self.name)
+            first = first or (action, part)
+            if feasible is None or feasible(action) is None:
+                self.part = part
+                return action
+        action, self.part = first
+        return action
+
+    def on_done(self) -> None:
+        self.remaining = self.remaining * (1.0 - self.part)
+        self.moves += 1
+
+    def on_update(self) -> Status:
+        status = super().on_update()
+        if status is not Status.SUCCESS or np.linalg.norm(self.remaining) < 1e-3:
+            return status
+        if self.moves >= MAX_MOVES:
+            raise SkillError(f"{self.name}: {np.linalg.norm(self.remaining) * 100:.0f} cm of the slide left after "
+                             f"{self.moves} moves, each only half as far as the arms could not go further")
+        self.action = self.plan()  # the rest of a slide made in parts
+        self.motion = self.backend.start(self.action)
+        self.feedback_message = f"{type(self.action).__name__} running (move {self.moves + 1})"
+        return Status.RUNNING
