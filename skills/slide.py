@@ -112,7 +112,7 @@ class SlideGarment(ActionSkill):
             return status
         if self.moves >= MAX_MOVES:
             raise SkillError(f"{self.name}: {np.linalg.norm(self.remaining) * 100:.0f} cm of the slide left after "
-                             f"{self.moves} moves, each only half as far as the arms could not go further")
+                             f"{self.moves} moves (the arms could make only part of each)")
         self.action = self.plan()  # the rest of a slide made in parts
         self.motion = self.backend.start(self.action)
         self.feedback_message = f"{type(self.action).__name__} running (move {self.moves + 1})"

@@ -15,7 +15,7 @@ import pytest
 from funnels.behaviours import runner
 from funnels.behaviours.loader import load_tree
 from funnels.behaviours.tick_log import NullLog
-from funnels.robots.base import Fling, NullBackend, PickPlace, PrivilegedStateMissing, Pose2D
+from funnels.robots.base import DoneMotion, Fling, MotionStatus, NullBackend, PickPlace, PrivilegedStateMissing, Pose2D
 from funnels.skills.policies.expert import ExpertPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -627,3 +627,59 @@ def test_a_slide_it_cannot_plan_fails_saying_why(tmp_path: Path, offset: str, me
     """)
     result = runner.run(load_tree(path), NullBackend(), NullLog())
     assert result.status == "FAILURE" and message in result.reason, result.reason
+
+
+class _ClothInView(NullBackend):
+    """A 40 x 30 cm cloth seen at the table's centre (it stays there: a stand-in), and a dry
+    run that refuses any grasp carried further than ``reach`` (m)."""
+
+    def __init__(self, reach: float) -> None:
+        super().__init__()
+        self.image_size = 100  # 1 cm a pixel: the view is 1 x 1 m
+        self.reach = reach
+        self.checked = 0
+
+    def observe(self):
+        obs = super().observe()
+        obs.rgb[35:65, 30:70] = (200, 80, 40)  # rows are -y, columns +x
+        obs.truth = {"table_rgb": (0, 0, 0)}
+        return obs
+
+    def start(self, action):
+        self.actions.append(action)
+        reason = self.check(action)
+        return DoneMotion(MotionStatus.FAILURE, reason) if reason else DoneMotion(MotionStatus.SUCCESS)
+
+    def check(self, action):
+        self.checked += 1
+        far = max(np.linalg.norm(np.subtract(place[:2], pick[:2])) for pick, place in (action.left, action.right))
+        return f"too far ({far:.2f} m)" if far > self.reach + 1e-9 else None
+
+
+@pytest.mark.parametrize("reach, moves", [(0.5, [0.3]), (0.2, [0.15, 0.15])])
+def test_a_slide_the_arms_cannot_make_at_once_is_made_in_parts(tmp_path: Path, reach: float, moves: list) -> None:
+    path = tree(tmp_path, """
+        name: t
+        root: {slide_garment: {offset: [-0.30, 0.0]}}
+    """)
+    backend = _ClothInView(reach)
+    result = runner.run(load_tree(path), backend, NullLog())
+    assert result.status == "SUCCESS", result.reason
+    carried = [round(float(np.linalg.norm(np.subtract(a.left[1][:2], a.left[0][:2]))), 4) for a in backend.actions]
+    assert carried == moves
+    first = backend.actions[0]
+    # Across the slide (along y), 13 cm either side of the cloth's centre and 10 cm ahead of it.
+    assert sorted(p[1] for p in (first.left[0], first.right[0])) == pytest.approx([-0.13, 0.13], abs=0.01)
+    assert [p[0] for p in (first.left[0], first.right[0])] == pytest.approx([-0.1, -0.1], abs=0.01)
+
+
+def test_a_slide_the_arms_cannot_make_even_in_parts_fails_with_the_backends_reason(tmp_path: Path) -> None:
+    path = tree(tmp_path, """
+        name: t
+        root: {slide_garment: {offset: [-0.30, 0.0]}}
+    """)
+    backend = _ClothInView(0.1)
+    result = runner.run(load_tree(path), backend, NullLog())
+    assert result.status == "FAILURE"
+    assert "slide_garment: DualPickPlace failed: too far (0.30 m)" in result.reason, result.reason
+    assert backend.checked == 9  # every candidate dry-run, then the first offered and refused

@@ -730,16 +730,20 @@ def _ironing_stroke() -> dict:
         blind = cloth_mask(obs.rgb, table_color=obs.truth["table_rgb"])  # board colour not left out
         blind_iou = float((blind & true).sum() / (blind | true).sum())
         top = b.world.board_top()
+        before = b.world.vertices().copy()
         m = b.start(IronStroke(path=((0.0, -0.15, top), (0.0, 0.15, top))))
         status = run(m)
+        still = bool(np.array_equal(before, b.world.vertices()))
+        physics_steps = b.last_motion_info["physics_steps"]
         moved = np.abs(log.arm_states[len(log.arm_states) // 2]["right"] - log.arm_states[0]["right"]).max()
         out = dict(shape=shape, mask_iou=mask_iou, blind_iou=blind_iou, status=status.name, reason=m.reason, ticks=m.ticks, meshes=len(log.meshes),
-                   last=log.meshes[-1][0], moved=float(moved), finite=bool(np.all(np.isfinite(b.world.vertices()))))
-        # The cloth blows up mid-stroke (a vertex thrown 3 m up): the iron never touches it,
-        # so the last good state comes back and the stroke goes on.
+                   last=log.meshes[-1][0], moved=float(moved), finite=bool(np.all(np.isfinite(b.world.vertices()))),
+                   still=still, physics_steps=physics_steps)
+        # Over cloth still moving (a rebuilt world not known to be at rest) the stroke steps
+        # the physics; the cloth blows up (a vertex thrown 3 m up): the iron never touches
+        # it, so the last good state comes back and the stroke goes on.
+        b.restore_state(b.world.vertices())
         again = b.start(IronStroke(path=((0.0, -0.15, top), (0.0, 0.15, top))))
-        while again.plan.phase_at(again.t) != "stroke":
-            assert again.poll().name == "RUNNING", again.reason
         bad = b.world.vertices()
         bad[5, 2] += 3.0
         b.world.set_vertices(bad)
@@ -764,8 +768,10 @@ def test_ironing_stroke_and_per_tick_logging() -> None:
     assert r["meshes"] >= r["ticks"] and r["last"] == "world/cloth"
     assert r["moved"] > 0.05  # the iron arm's joints were logged as it moved
     assert r["finite"]
+    # Over cloth at rest the stroke steps no physics: the cloth stays exactly where it lay.
+    assert r["still"] and r["physics_steps"] == 0
     assert r["thrown"] == "SUCCESS", r["thrown_reason"]
-    assert len(r["recovered"]) == 1 and "(stroke)" in r["recovered"][0] and r["thrown_top"] < 0.5
+    assert len(r["recovered"]) == 1 and "blew up" in r["recovered"][0] and r["thrown_top"] < 0.5
     no_iron = SimBackend(image_size=32)
     try:
         no_iron.reset(make_task("skirt", "canonical", 0, 0, world=no_iron.world, vertex_budget=240))

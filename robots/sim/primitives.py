@@ -260,7 +260,10 @@ class SimMotion:
             self.settle_time += dt
         b._clock += dt
         self.steps += 1
-        if w.holding() or not b.monitor.settled or self.plan.tool == "iron":
+        # Physics only while it can change something: an iron stroke over cloth at rest
+        # steps none either, as its iron has no collision shape (stepped, the cloth's own
+        # self-collision jitter moved a funnelled shirt 7-37 cm in a 12 s stroke, measured).
+        if w.holding() or not b.monitor.settled:
             coarse = in_plan and self.coarse_phases and self.plan.phase_at(self.t) in self.coarse_phases
             w.step(1 if coarse else self.substeps)
             self.physics_steps += 1
