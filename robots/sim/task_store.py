@@ -8,7 +8,7 @@ every run of a seed starts from the same process state, the first as every later
 The task is kept in ``tasks/`` of :func:`~.cache.cache_root`, named by everything it
 depends on (the seed, the episode, the garment and generation settings, the world
 config, the sim's code and the numpy and pybullet versions), so a later run skips the
-generation (the default shirt task: 6.4 s of its 71 s, measured).
+generation (the default shirt task: 7.9 s of its 71 s, measured).
 """
 
 from __future__ import annotations
