@@ -372,23 +372,14 @@ def test_expert_does_not_offer_the_refused_pick_place_again_next_door(backend: S
         refused.append(action)
 
 
-def _request(seed: int = 3, episode: int = 0):
-    from funnels.robots.sim.task_store import TaskRequest
-    from funnels.robots.sim.world import WorldConfig
-
-    return TaskRequest("shirt", "hard", "test", seed, episode, 240, "table", WorldConfig(), CHEAP)
-
-
-def test_a_seed_whose_garment_blows_up_at_generation_gets_the_next_instance(monkeypatch, tmp_path) -> None:
+def test_a_seed_whose_garment_blows_up_at_generation_gets_the_next_instance(monkeypatch) -> None:
     """A reset from the seed skips a garment instance whose every drop blows up (the ironing
-    scene's seed 7 did: the tree crashed at reset_garment), with a warning, as generate_tasks
-    does. Here in this process: a child that cannot start (no such interpreter) is said
-    and the task generated here instead, which is what lets the blow-up be staged."""
-    from funnels.robots.sim import task_store
+    scene's seed 7 did: the tree crashed at reset_garment), with a warning, as generate_tasks does."""
+    import funnels.robots.sim.backend as sim_backend
     from funnels.robots.sim.garments import seeds_for_split
     from funnels.robots.sim.tasks import BlowUp
 
-    real = task_store.make_task
+    real = sim_backend.make_task
     first = seeds_for_split("shirt", "test", 2, start=3 * 1000)  # the seed's first two test-split garments
 
     def blows_up_once(category, kind, inst, *args, **kwargs):
@@ -396,85 +387,14 @@ def test_a_seed_whose_garment_blows_up_at_generation_gets_the_next_instance(monk
             raise BlowUp("task generation blew up 3 times (vertex speed 87.9 m/s)")
         return real(category, kind, inst, *args, **kwargs)
 
-    monkeypatch.setattr(task_store, "make_task", blows_up_once)
-    monkeypatch.setattr(task_store, "_python", lambda: str(tmp_path / "no-python"))
+    monkeypatch.setattr(sim_backend, "make_task", blows_up_once)
     b = SimBackend(image_size=64, vertex_budget=240, seed=3, split="test", generation=CHEAP)
     try:
-        with pytest.warns(UserWarning) as said:
+        with pytest.warns(UserWarning, match=f"instance {first[0]} skipped: task generation blew up"):
             b.reset()
-        texts = [str(w.message) for w in said]
-        assert any(t.startswith("task generation in a fresh process failed") for t in texts), texts
-        assert any(f"instance {first[0]} skipped: task generation blew up" in t for t in texts), texts
         assert b.task.instance_seed == first[1] and b.task.split == "test"
     finally:
         b.close()
-
-
-def test_a_seed_whose_every_spare_garment_blows_up_is_refused_naming_them(monkeypatch) -> None:
-    from funnels.robots.sim import task_store
-    from funnels.robots.sim.tasks import BlowUp
-
-    def always(category, kind, inst, *args, **kwargs):
-        raise BlowUp("cloth fell through the table (z -2.38 m)")
-
-    monkeypatch.setattr(task_store, "make_task", always)
-    world = SimWorld()
-    try:
-        with pytest.raises(BlowUp, match="no shirt task for seed 3: shirt instance .* skipped: cloth fell") as refused:
-            task_store.generate_here(_request(), world)
-    finally:
-        world.close()
-    assert str(refused.value).count("skipped") == task_store.SPARE_INSTANCES
-
-
-def test_a_generated_task_comes_from_a_fresh_process_and_is_kept(monkeypatch, tmp_path) -> None:
-    """Two generations of one seed in fresh processes agree to the bit (so a run never
-    depends on what its own process simulated before the reset); the task is kept, and the
-    next backend of the same settings takes it from the store without generating."""
-    from funnels.robots.sim import task_store
-
-    monkeypatch.setenv("FUNNELS_CACHE_DIR", "")  # nothing kept: both generate
-    tasks = []
-    for _ in range(2):
-        b = SimBackend(image_size=64, vertex_budget=240, seed=3, split="test", generation=CHEAP)
-        try:
-            b.reset()
-            tasks.append(b.task)
-        finally:
-            b.close()
-    assert np.array_equal(tasks[0].vertices, tasks[1].vertices) and tasks[0].params == tasks[1].params
-
-    monkeypatch.setenv("FUNNELS_CACHE_DIR", str(tmp_path))
-    request = _request()
-    kept = task_store.generated_task(request)
-    assert np.array_equal(kept.vertices, tasks[0].vertices)
-    assert task_store.stored_path(request).exists()
-    monkeypatch.setattr(task_store, "_python", lambda: str(tmp_path / "no-python"))  # a child would now warn
-    b = SimBackend(image_size=64, vertex_budget=240, seed=3, split="test", generation=CHEAP)
-    try:
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")
-            b.reset()
-        assert np.array_equal(b.task.vertices, tasks[0].vertices)
-        assert np.array_equal(b.task.goal_canonical, tasks[0].goal_canonical)
-        # Another episode, another task: not the stored one.
-        assert task_store.stored_path(_request(episode=1)) != task_store.stored_path(request)
-    finally:
-        b.close()
-
-
-def test_an_unreadable_stored_task_is_made_again(monkeypatch, tmp_path) -> None:
-    from funnels.robots.sim import task_store
-
-    monkeypatch.setenv("FUNNELS_CACHE_DIR", str(tmp_path))
-    request = _request(seed=4)
-    path = task_store.stored_path(request)
-    path.parent.mkdir(parents=True)
-    path.write_bytes(b"half a file")
-    task = task_store.generated_task(request)
-    assert task.split == "test" and load_tasks(path)[0].instance_seed == task.instance_seed
 
 
 def test_nested_settings_from_a_tree_file_reach_the_world() -> None:

@@ -42,11 +42,13 @@ from ..plans import PICK_PLACE_PHASES, PlanConfig, plan_action
 from .camera import BACK_RGB, BOARD_RGB, FRONT_RGB, TABLE_RGB, CameraConfig, make_camera, render
 from .garments import BACK, Garment
 from .primitives import ClothMonitor, FaultLimits, SettleConfig, SimMotion
-from .task_store import TaskRequest, generated_task
-from .tasks import GenerationConfig, Task
+from .tasks import BlowUp, GenerationConfig, Task, make_task
 from .world import SimWorld, WorldConfig, rest_edge_lengths
 
 __all__ = ["SimBackend"]
+
+SPARE_INSTANCES = 5  # garment instances a seed's reset tries before it gives up
+
 
 class SimBackend:
     """Two kinematic UR5 arms, a table and one garment in pybullet (DIRECT).
@@ -195,11 +197,23 @@ class SimBackend:
         self._clock += dt
 
     def _generate_task(self) -> Task:
-        """The seed's next task, generated in a fresh process or taken from the store
-        (task_store.py says why)."""
-        request = TaskRequest(self.category, self.kind, self.split, self.seed, self._episode, self.vertex_budget,
-                              self.scene, self.world.config, self.generation)
-        return generated_task(request, self.world)
+        """The seed's next task. As ``generate_tasks`` does, a garment instance whose every
+        drop blows up is skipped for the next one of the split (the ironing scene's seed 7,
+        measured: three blow-ups, and the tree crashed at its reset)."""
+        import warnings
+
+        from .garments import seeds_for_split
+
+        skipped = []
+        for inst in seeds_for_split(self.category, self.split, SPARE_INSTANCES, start=self.seed * 1000 + self._episode):
+            try:
+                return make_task(self.category, self.kind, inst, self.seed * 7919 + self._episode,
+                                 world=self.world, vertex_budget=self.vertex_budget, gen=self.generation,
+                                 scene=self.scene)
+            except BlowUp as exc:
+                skipped.append(f"instance {inst}: {exc}")
+                warnings.warn(f"{self.category} instance {inst} skipped: {exc}", stacklevel=3)
+        raise BlowUp(f"no {self.category} task for seed {self.seed}: " + "; ".join(skipped))
 
     def reset(self, task: Task | None = None) -> None:
         """Load ``task`` (exact stored positions), or generate one from the seed."""

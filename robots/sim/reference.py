@@ -29,7 +29,6 @@ from typing import TYPE_CHECKING, Callable, Hashable
 import numpy as np
 
 from ..base import Action, MotionStatus, Observation, Pose2D
-from .cache import cache_root, write_whole
 
 if TYPE_CHECKING:
     from .backend import SimBackend
@@ -150,10 +149,13 @@ def _file_name(cache_key: tuple) -> str:
 
 # ------------------------------------------------------------------------ on disk
 def store_dir() -> Path | None:
-    """Where references computed in a fresh process are kept: ``references/`` in
-    :func:`~.cache.cache_root` (None when the cache is off)."""
-    root = cache_root()
-    return root / "references" if root else None
+    """Where references computed in a fresh process are kept: ``$FUNNELS_CACHE_DIR/references``
+    (an empty FUNNELS_CACHE_DIR turns the store off), else ``$XDG_CACHE_HOME/funnels/references``,
+    else ``~/.cache/funnels/references``."""
+    root = os.environ.get("FUNNELS_CACHE_DIR")
+    if root is None:
+        root = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "funnels")
+    return Path(root) / "references" if root else None
 
 
 @functools.lru_cache(maxsize=1)
@@ -194,10 +196,18 @@ def _load_stored(cache_key: tuple) -> bool:
 
 
 def _store(cache_key: tuple, vertices: np.ndarray) -> None:
-    """Keep a reference on disk, whole or not at all."""
+    """Keep a reference on disk, whole or not at all; a store that cannot be written (a
+    read-only home, a full disk) only costs the next run the time to recompute it."""
     path = stored_path(cache_key)
-    if path is not None:
-        write_whole(path, lambda tmp: np.save(tmp, vertices))
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")
+        np.save(tmp, vertices)
+        os.replace(tmp, path)
+    except OSError:
+        pass
 
 
 # ------------------------------------------------------------------------ prefetching
