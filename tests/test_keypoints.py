@@ -214,8 +214,6 @@ def test_implausible_keypoints_fail_with_the_reason() -> None:
 
 
 def test_the_behaviour_writes_the_blackboard_entry_in_a_tree(sim, tmp_path: Path) -> None:
-    import funnels.skills.keypoints  # noqa: F401  (registers detect_keypoints)
-
     tree = tmp_path / "kp.yaml"
     tree.write_text(textwrap.dedent("""
         name: kp
