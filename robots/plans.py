@@ -57,6 +57,8 @@ class PlanConfig:
             physics steps (bench/fold_speed.py, session 23).
         fold_carry_blend: corner radius of the cruise (m), at most half either side.
         fold_carry_ramp: the cruise's time from rest to its speed and back (s).
+        pick_place_carry_profile: the same for a one-arm pick&place (the funnel's
+            corrections): ``"smooth"`` or ``"cruise"`` (with the fold's blend and ramp).
     """
 
     travel_speed: float = 0.6
@@ -80,10 +82,12 @@ class PlanConfig:
     fold_carry_profile: str = "cruise"
     fold_carry_blend: float = 0.04
     fold_carry_ramp: float = 0.2
+    pick_place_carry_profile: str = "smooth"
 
     def __post_init__(self) -> None:
-        if self.fold_carry_profile not in ("smooth", "cruise"):
-            raise SettingError(("fold_carry_profile",), f"expected 'smooth' or 'cruise', got {self.fold_carry_profile!r}")
+        for name in ("fold_carry_profile", "pick_place_carry_profile"):
+            if getattr(self, name) not in ("smooth", "cruise"):
+                raise SettingError((name,), f"expected 'smooth' or 'cruise', got {getattr(self, name)!r}")
         if not self.fold_carry_ramp > 0:
             raise SettingError(("fold_carry_ramp",), f"expected a time > 0 (s), got {self.fold_carry_ramp!r}")
 
@@ -352,7 +356,8 @@ def plan_pick_place(a: PickPlace, start, home, cfg: PlanConfig, *, arm: str) -> 
     if arm not in ARMS:
         raise ValueError(f"PickPlace needs arm 'left' or 'right' here, got {arm!r}")
     b = _Builder(start, cfg)
-    _pick_and_place(b, {arm: (_p(a.pick), _p(a.place))}, a.lift, cfg.carry_speed)
+    _pick_and_place(b, {arm: (_p(a.pick), _p(a.place))}, a.lift, cfg.carry_speed,
+                    cruise=cfg.pick_place_carry_profile == "cruise")
     b.move(home, phase="home")
     return b.build(a)
 

@@ -207,3 +207,32 @@ def test_a_cruising_fold_holds_the_cloth_shorter_along_the_same_corners() -> Non
     assert all(abs(e.t - c1) < 1e-9 for e in release)
     with pytest.raises(SettingError, match="'smooth' or 'cruise'"):
         PlanConfig(fold_carry_profile="fast")
+
+
+def test_a_one_arm_pick_place_cruises_only_when_asked() -> None:
+    """``pick_place_carry_profile``: the funnel's one-arm pick&place keeps its three moves
+    from rest by default; ``cruise`` holds it shorter, never above the carry speed, and lets
+    go at the same point; the fold's setting does not change it."""
+    from funnels.robots.base import PickPlace, SettingError
+    from funnels.robots.plans import PlanConfig, plan_action
+
+    start = home = {"left": np.array([-0.3, 0.0, 0.3]), "right": np.array([0.3, 0.0, 0.3])}
+    pp = PickPlace(pick=(-0.1, 0.2, 0.0), place=(-0.1, -0.1, 0.0), lift=0.1)
+
+    def held(cfg: PlanConfig) -> tuple[object, float, float]:
+        plan = plan_action(pp, start, home, cfg, arm="left")
+        spans = {name: (t0, t1) for t0, t1, name in plan.phases}
+        return plan, spans["lift"][0], spans["lower"][1]
+
+    default, d0, d1 = held(PlanConfig(fold_carry_profile="cruise"))
+    smooth, s0, s1 = held(PlanConfig(fold_carry_profile="smooth"))
+    assert d1 - d0 == pytest.approx(s1 - s0)  # the fold's profile is not the pick&place's
+    cruise, c0, c1 = held(PlanConfig(pick_place_carry_profile="cruise"))
+    assert 0.6 < (c1 - c0) / (s1 - s0) < 0.85
+    ts = np.arange(c0, c1, 1 / 480)
+    path = np.array([cruise.positions(t)["left"] for t in ts])
+    assert (np.linalg.norm(np.diff(path, axis=0), axis=1) * 480).max() <= PlanConfig().carry_speed + 1e-6
+    np.testing.assert_allclose(cruise.positions(c1)["left"], smooth.positions(s1)["left"], atol=1e-9)
+    with pytest.raises(SettingError, match="'smooth' or 'cruise'") as refused:
+        PlanConfig(pick_place_carry_profile="fast")
+    assert refused.value.path == ("pick_place_carry_profile",)  # the config file's line is found by it
