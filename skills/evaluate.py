@@ -727,6 +727,8 @@ def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None
             "refused": float(np.mean([bool(r.fold_error) for r in rows])),
             "errors": float(sum(bool(r.error) for r in rows)),
             "place_error": _mean_of_known([r.place_error for r in rows]),
+            "steps": float(np.mean([r.steps for r in rows])),
+            "wall": float(np.median([r.wall for r in rows])),  # a few long episodes skew the mean
         }
     return out
 
@@ -737,14 +739,16 @@ def _mean_of_known(values: Sequence[float]) -> float:
 
 
 def format_fold_table(summary: dict[str, dict[str, float]]) -> str:
-    """The folding table: one row per start (place cm: the last fold's place error)."""
+    """The folding table: one row per start (place cm: the last fold's place error; steps:
+    unfolding actions on average; wall s: an episode's median wall time)."""
     head = (f"{'start':<10}{'n':>5}{'success %':>16}{'by R_CA %':>11}{'R_unf':>8}{'R_CA':>8}{'IoU':>7}"
-            f"{'refused %':>11}{'place cm':>10}")
+            f"{'refused %':>11}{'place cm':>10}{'steps':>7}{'wall s':>8}")
     lines = [head]
     for start, s in summary.items():
         lines.append(f"{start:<10}{int(s['n']):>5}{100 * s['success']:>9.1f} ± {100 * s['success_se']:<4.1f}"
                      f"{100 * s['success_ca']:>11.1f}{s['r_unf']:>8.3f}{s['r_ca']:>8.3f}{s['iou']:>7.3f}"
-                     f"{100 * s['refused']:>11.1f}{100 * s.get('place_error', math.nan):>10.1f}")
+                     f"{100 * s['refused']:>11.1f}{100 * s.get('place_error', math.nan):>10.1f}"
+                     f"{s.get('steps', math.nan):>7.1f}{s.get('wall', math.nan):>8.0f}")
     return "\n".join(lines)
 
 

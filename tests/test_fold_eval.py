@@ -21,8 +21,9 @@ def rows() -> list[FoldResult]:
     return [
         FoldResult(0, "crumpled", r_unf=0.40, r_ca=0.30),
         FoldResult(1, "crumpled", r_unf=math.nan, r_ca=math.nan, error="RuntimeError: broke"),
-        FoldResult(0, "funnel", success=True, r_unf=0.08, r_ca=0.05, iou=0.8, steps=3),
-        FoldResult(1, "funnel", r_unf=0.15, r_ca=0.09, iou=0.7, steps=10, fold_error="fold_half: refused"),
+        FoldResult(0, "funnel", success=True, r_unf=0.08, r_ca=0.05, iou=0.8, steps=3, wall=60.0),
+        FoldResult(1, "funnel", r_unf=0.15, r_ca=0.09, iou=0.7, steps=10, fold_error="fold_half: refused", wall=70.0),
+        FoldResult(2, "funnel", success=True, r_unf=0.09, r_ca=0.06, iou=0.8, steps=3, wall=600.0),
     ]
 
 
@@ -30,11 +31,13 @@ def test_success_rates_follow_the_threshold_and_broken_episodes_count_as_failure
     s = summarise_fold(rows(), threshold=0.1)
     assert s["crumpled"]["success"] == 0.0 and s["crumpled"]["errors"] == 1
     assert s["crumpled"]["r_unf"] == pytest.approx(0.40)  # the broken one has no R_unf to average
-    assert s["funnel"]["success"] == 0.5 and s["funnel"]["success_ca"] == 0.5
-    assert s["funnel"]["refused"] == 0.5
+    assert s["funnel"]["success"] == pytest.approx(2 / 3) and s["funnel"]["success_ca"] == pytest.approx(2 / 3)
+    assert s["funnel"]["refused"] == pytest.approx(1 / 3)
+    assert s["funnel"]["steps"] == pytest.approx(16 / 3)
+    assert s["funnel"]["wall"] == 70.0  # the median: one 10-minute episode does not set it
     # A fold a skill refused or failed counts as a failure however close it measures
     # (fold_shirt.yaml stops there), at any threshold.
-    assert summarise_fold(rows(), threshold=0.2)["funnel"]["success"] == 0.5
+    assert summarise_fold(rows(), threshold=0.2)["funnel"]["success"] == pytest.approx(2 / 3)
     assert summarise_fold(rows(), threshold=0.2)["crumpled"]["success"] == 0.0
     assert "fling" not in s  # rows that were not run are not reported
 
