@@ -654,13 +654,25 @@ def _save_reference(stored: Path, reference: np.ndarray) -> None:
     os.replace(tmp, stored)  # whole, or not at all
 
 
+class RayJoinError(ValueError):
+    """``--ray-address`` named a cluster this process could not join."""
+
+
 def init_ray(workers: int, ray_address: str | None) -> Any:
     """Ray, joined to ``ray_address`` or started locally with ``workers`` CPUs (once)."""
     import ray
 
     if not ray.is_initialized():
         if ray_address:
-            ray.init(address=ray_address, log_to_driver=False)
+            try:
+                ray.init(address=ray_address, log_to_driver=False)
+            except ConnectionError as exc:
+                # Ray >= 2.59 starts a cluster with token authentication on, and a driver in
+                # another mode is refused with only a retry log (measured with `ray start`).
+                raise RayJoinError(
+                    f"--ray-address {ray_address}: could not join that Ray cluster ({exc}); start it and run "
+                    "this with the same RAY_AUTH_MODE, and in token mode the cluster's token "
+                    "(RAY_AUTH_TOKEN, or ~/.ray/auth_token)") from None
         else:
             ray.init(num_cpus=max(workers, 1), include_dashboard=False, log_to_driver=False)
     return ray

@@ -362,3 +362,27 @@ def test_eval_config_reaches_every_episode_and_a_bad_one_names_its_line(tmp_path
     # The settings are part of the run's key: a run with other settings does not resume it.
     assert evaluate.run_key(str(tasks), fold) != evaluate.run_key(str(tasks), {**fold, "backend": {}})
     assert json.dumps(evaluate.run_key(str(tasks), fold))  # stored as JSON in OUT/run.json
+
+
+def test_a_ray_cluster_that_refuses_this_process_is_one_line_naming_the_address(monkeypatch, capsys) -> None:
+    """Ray >= 2.59 starts clusters with token authentication on; a driver in another mode
+    gets only retry logs and a ConnectionError. `--ray-address` says what to set instead,
+    through `funnels eval fold` and `funnels train funnel` alike (a ValueError: exit 2)."""
+    import ray
+
+    from funnels.skills import evaluate
+
+    def refuse(*args, **kwargs):
+        raise ConnectionError("Failed to connect to Ray cluster at 10.0.0.9:6379")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", refuse)
+    with pytest.raises(evaluate.RayJoinError, match=r"--ray-address 10.0.0.9:6379: could not join .*RAY_AUTH_MODE"):
+        evaluate.init_ray(2, "10.0.0.9:6379")
+    assert issubclass(evaluate.RayJoinError, ValueError)  # the CLIs' one-line bad-input path
+    from funnels.skills.policies import training
+
+    monkeypatch.setattr(training, "train", lambda *a, **k: evaluate.init_ray(1, k["ray_address"]))
+    assert training.main(["--out", "unused", "--ray-address", "10.0.0.9:6379"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("funnels train funnel: --ray-address 10.0.0.9:6379") and len(err.splitlines()) == 1

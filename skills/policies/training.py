@@ -93,6 +93,7 @@ from funnels.perception.metrics import iou
 from funnels.perception.reward import DELTA_REWARD_SCALE, PAPER_TAU, Rewards, delta_rewards, rewards
 from funnels.perception.views import ViewStack, uv_to_rc
 from funnels.robots.base import Action, DualPickPlace, Fling, MotionStatus, Observation, PickPlace, Pose2D, require_truth
+from funnels.skills.evaluate import RayJoinError
 from funnels.skills.policies.replay import SOURCES, Batch, ReplayBuffer, Transition
 from funnels.skills.policies.value_maps import (
     PRIMITIVES,
@@ -1266,7 +1267,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except TreeError as exc:
         print(exc, file=sys.stderr)
         return 2
-    except (CheckpointError, TrainingError, ValidationError) as exc:
+    except (CheckpointError, TrainingError, ValidationError, RayJoinError) as exc:
         print(f"funnels train funnel: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(summary))
