@@ -670,9 +670,9 @@ def init_ray(workers: int, ray_address: str | None) -> Any:
                 # Ray >= 2.59 starts a cluster with token authentication on, and a driver in
                 # another mode is refused with only a retry log (measured with `ray start`).
                 raise RayJoinError(
-                    f"--ray-address {ray_address}: could not join that Ray cluster ({exc}); start it and run "
-                    "this with the same RAY_AUTH_MODE, and in token mode the cluster's token "
-                    "(RAY_AUTH_TOKEN, or ~/.ray/auth_token)") from None
+                    f"--ray-address {ray_address}: could not join that Ray cluster ({exc}); run funnels with "
+                    "the cluster's RAY_AUTH_MODE and, in token mode, its token (RAY_AUTH_TOKEN or "
+                    "~/.ray/auth_token)") from None
         else:
             ray.init(num_cpus=max(workers, 1), include_dashboard=False, log_to_driver=False)
     return ray
