@@ -224,7 +224,7 @@ def test_a_one_arm_pick_place_cruises_only_when_asked() -> None:
         spans = {name: (t0, t1) for t0, t1, name in plan.phases}
         return plan, spans["lift"][0], spans["lower"][1]
 
-    default, d0, d1 = held(PlanConfig(fold_carry_profile="cruise"))
+    _, d0, d1 = held(PlanConfig(fold_carry_profile="cruise"))
     smooth, s0, s1 = held(PlanConfig(fold_carry_profile="smooth"))
     assert d1 - d0 == pytest.approx(s1 - s0)  # the fold's profile is not the pick&place's
     cruise, c0, c1 = held(PlanConfig(pick_place_carry_profile="cruise"))

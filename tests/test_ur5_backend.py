@@ -132,8 +132,12 @@ def test_motions_run_to_success_on_simulated_arms(sim) -> None:
     assert grips == [True, False, True, False]  # fold: grasp, release; fling: grasp, release
 
 
-@pytest.mark.parametrize("cruising", ["fold", "pick_place"])
-def test_a_cruising_fold_is_one_blended_move_on_the_arms(tmp_path: Path, cruising: str) -> None:
+@pytest.mark.parametrize("setting, action", [
+    ("fold_carry_profile", DualPickPlace(left=((-0.2, 0.1, 0.01), (-0.2, -0.1, 0.01)),
+                                         right=((0.2, 0.1, 0.01), (0.2, -0.1, 0.01)), lift=0.1, speed=0.3)),
+    ("pick_place_carry_profile", PickPlace(pick=(-0.2, 0.1, 0.01), place=(-0.2, -0.15, 0.01), lift=0.1)),
+], ids=["fold", "pick_place"])
+def test_a_cruising_fold_is_one_blended_move_on_the_arms(tmp_path: Path, setting: str, action) -> None:
     """``fold_carry_profile: cruise`` (and ``pick_place_carry_profile`` for one arm)
     samples the held part densely: on the UR5s that is one moveL path per arm from the
     grasp to the release, blended throughout (each blend within half its segments, as the
@@ -142,13 +146,7 @@ def test_a_cruising_fold_is_one_blended_move_on_the_arms(tmp_path: Path, cruisin
     from funnels.robots.ur5.backend import GripperStep, MoveStep
 
     clock = FakeClock()
-    config = PlanConfig(fold_carry_profile="cruise") if cruising == "fold" else PlanConfig(pick_place_carry_profile="cruise")
-    with UR5Backend(calibrated_config(tmp_path), clock=clock, plan_config=config) as b:
-        if cruising == "fold":
-            action = DualPickPlace(left=((-0.2, 0.1, 0.01), (-0.2, -0.1, 0.01)),
-                                   right=((0.2, 0.1, 0.01), (0.2, -0.1, 0.01)), lift=0.1, speed=0.3)
-        else:
-            action = PickPlace(pick=(-0.2, 0.1, 0.01), place=(-0.2, -0.15, 0.01), lift=0.1)
+    with UR5Backend(calibrated_config(tmp_path), clock=clock, plan_config=PlanConfig(**{setting: "cruise"})) as b:
         m = b.start(action)
         assert run(m, clock) is MotionStatus.SUCCESS, m.reason
         steps = b.last_steps
