@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections import Counter
 from pathlib import Path
 
 from funnels.skills import evaluate
@@ -123,7 +124,9 @@ def main() -> None:
         summary = evaluate.summarise_fold(results, args.threshold)
         print(evaluate.format_fold_table(summary))
         cells = ", ".join(f"{k} {100 * v['success']:.1f}%" for k, v in summary.items())
-        print(f"fold success (R_unf <= {args.threshold}) on {len({r.index for r in results})} tasks: {cells}")
+        # Rows per start, not distinct indices: CSVs of two task sets joined repeat indices.
+        tasks = max(Counter(r.start for r in results).values(), default=0)
+        print(f"fold success (R_unf <= {args.threshold}) on {tasks} tasks: {cells}")
         return
     args.tasks_dir.mkdir(parents=True, exist_ok=True)
 

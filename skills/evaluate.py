@@ -383,6 +383,8 @@ class FoldResult:
     steps: int = 0  # unfolding actions taken
     fold_error: str = ""  # why the fold skills refused or failed ("" when they ran)
     place_error: float = math.nan  # the last fold: farthest its let-go cloth came to rest from the release (m)
+    faults: str = ""  # every refused motion's reason and every cloth fault gone on from, "; "-joined (what a
+    # FaultLimits change could alter: a row without a stretch fault is the same under a higher limit)
     wall: float = 0.0
     error: str = ""  # the episode itself broke (then it counts as a failure)
 
@@ -441,6 +443,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     t0 = time.monotonic()
     result = FoldResult(index, start)
     sim = make_backend("sim", backend)
+    motions: list[Any] = []  # every motion the episode started
     try:
         trees = {name: tree_from_text(text, name) for name, text in texts.items()}
         sim.reset(task)
@@ -448,13 +451,17 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         if images:  # the reference fold, as the camera would see it (the row resets the garment)
             sim.world.set_vertices(reference)
             _save_image(Path(images) / f"{index:03d}_reference.png", sim.observe().rgb)
-        started = sim.start
-        sim.start = lambda action: (setattr(result, "steps", result.steps + 1), started(action))[1]
-        try:  # count the unfolding actions
-            unfolded = unless_interrupted(runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(),
-                                       max_ticks=200_000))
-        finally:
-            sim.start = started
+        started, unfolding = sim.start, [True]
+
+        def start_counted(action: Any) -> Any:
+            motions.append(started(action))
+            result.steps += unfolding[0]  # count the unfolding actions
+            return motions[-1]
+
+        sim.start = start_counted
+        unfolded = unless_interrupted(runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(),
+                                   max_ticks=200_000))
+        unfolding[0] = False
         before = sim.observe()
         result.iou = measure(before, pose)["iou"]
         used = None  # the keypoints the folds were planned from
@@ -484,9 +491,23 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     except Exception as exc:  # one broken episode must not end the evaluation
         result.error = f"{type(exc).__name__}: {exc}"
     finally:
+        result.faults = "; ".join(motion_faults(motions))
         sim.close()
     result.wall = time.monotonic() - t0
     return result
+
+
+def motion_faults(motions: Sequence[Any]) -> list[str]:
+    """What went wrong in these motions, in order: each refused one's reason, and the cloth
+    faults the sim undid and went on from (``SimMotion.recovered``)."""
+    from funnels.robots.base import MotionStatus
+
+    out = []
+    for m in motions:
+        out += list(getattr(m, "recovered", ()))
+        if m.status is MotionStatus.FAILURE:
+            out.append(m.reason)
+    return out
 
 
 def tree_from_text(text: str, name: str, overrides: dict[str, Any] | None = None) -> Any:

@@ -22,7 +22,8 @@ def rows() -> list[FoldResult]:
         FoldResult(0, "crumpled", r_unf=0.40, r_ca=0.30),
         FoldResult(1, "crumpled", r_unf=math.nan, r_ca=math.nan, error="RuntimeError: broke"),
         FoldResult(0, "funnel", success=True, r_unf=0.08, r_ca=0.05, iou=0.8, steps=3, wall=60.0),
-        FoldResult(1, "funnel", r_unf=0.15, r_ca=0.09, iou=0.7, steps=10, fold_error="fold_half: refused", wall=70.0),
+        FoldResult(1, "funnel", r_unf=0.15, r_ca=0.09, iou=0.7, steps=10, fold_error="fold_half: refused", wall=70.0,
+                   faults="Fling: the cloth blew up (an edge stretched 12.3x, limit 12.0); Fling: out of reach"),
         FoldResult(2, "funnel", success=True, r_unf=0.09, r_ca=0.06, iou=0.8, steps=3, wall=600.0),
     ]
 
@@ -45,11 +46,24 @@ def test_success_rates_follow_the_threshold_and_broken_episodes_count_as_failure
 def test_results_round_trip_through_the_csv(tmp_path: Path) -> None:
     path = write_fold_results(rows(), tmp_path)
     back = read_fold_results(path)
-    assert [(r.index, r.start, r.success, r.steps, r.fold_error, r.error) for r in back] == [
-        (r.index, r.start, r.success, r.steps, r.fold_error, r.error) for r in rows()]
+    assert [(r.index, r.start, r.success, r.steps, r.fold_error, r.faults, r.error) for r in back] == [
+        (r.index, r.start, r.success, r.steps, r.fold_error, r.faults, r.error) for r in rows()]
     again, first = summarise_fold(back, 0.1), summarise_fold(rows(), 0.1)
     for start in first:
         assert again[start] == pytest.approx(first[start], nan_ok=True)
+
+
+def test_a_rows_faults_list_refusals_and_the_faults_gone_on_from_in_order() -> None:
+    from types import SimpleNamespace
+
+    from funnels.robots.base import DoneMotion, MotionStatus
+    from funnels.skills.evaluate import motion_faults
+
+    went_on = SimpleNamespace(status=MotionStatus.SUCCESS, reason="",
+                              recovered=["the cloth blew up (an edge stretched 12.5x, limit 12.0) at t=3.10 s (retreat)"])
+    refused = DoneMotion(MotionStatus.FAILURE, "Fling: the left arm cannot reach [0.9, 0.1, 0.2]")
+    assert motion_faults([DoneMotion(MotionStatus.SUCCESS), went_on, refused]) == [went_on.recovered[0], refused.reason]
+    assert motion_faults([]) == []
 
 
 def test_the_table_images_show_the_keypoints_each_fold_was_planned_from(tmp_path: Path) -> None:

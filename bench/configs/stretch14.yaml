@@ -1,0 +1,5 @@
+# The cloth-fault monitor's stretch limit at 14x (default 12x): FaultLimits says normal
+# stretch reaches 8.5x (a fold carrying the top half) and blow-ups run 13x to thousands,
+# and three of session 27's ten fold-table failures were "blow-ups" at 12.1-17.9x.
+faults:
+  max_stretch: 14.0
