@@ -371,6 +371,9 @@ root:
 """
 
 
+FAULT_SEPARATOR = " | "  # between a row's faults (reasons themselves hold "; ")
+
+
 @dataclass
 class FoldResult:
     index: int
@@ -383,7 +386,7 @@ class FoldResult:
     steps: int = 0  # unfolding actions taken
     fold_error: str = ""  # why the fold skills refused or failed ("" when they ran)
     place_error: float = math.nan  # the last fold: farthest its let-go cloth came to rest from the release (m)
-    faults: str = ""  # every refused motion's reason and every cloth fault gone on from, "; "-joined (what a
+    faults: str = ""  # every refused motion's reason and every cloth fault gone on from, " | "-joined (what a
     # FaultLimits change could alter: a row without a stretch fault is the same under a higher limit)
     wall: float = 0.0
     error: str = ""  # the episode itself broke (then it counts as a failure)
@@ -491,7 +494,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     except Exception as exc:  # one broken episode must not end the evaluation
         result.error = f"{type(exc).__name__}: {exc}"
     finally:
-        result.faults = "; ".join(motion_faults(motions))
+        result.faults = FAULT_SEPARATOR.join(motion_faults(motions))
         sim.close()
     result.wall = time.monotonic() - t0
     return result

@@ -23,7 +23,7 @@ def rows() -> list[FoldResult]:
         FoldResult(1, "crumpled", r_unf=math.nan, r_ca=math.nan, error="RuntimeError: broke"),
         FoldResult(0, "funnel", success=True, r_unf=0.08, r_ca=0.05, iou=0.8, steps=3, wall=60.0),
         FoldResult(1, "funnel", r_unf=0.15, r_ca=0.09, iou=0.7, steps=10, fold_error="fold_half: refused", wall=70.0,
-                   faults="Fling: the cloth blew up (an edge stretched 12.3x, limit 12.0); Fling: out of reach"),
+                   faults="Fling: the cloth blew up (an edge stretched 12.3x, limit 12.0); restored | Fling: out of reach"),
         FoldResult(2, "funnel", success=True, r_unf=0.09, r_ca=0.06, iou=0.8, steps=3, wall=600.0),
     ]
 
