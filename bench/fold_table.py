@@ -21,6 +21,7 @@ can be made in several sittings and Ctrl-C loses only the folds running.
 from __future__ import annotations
 
 import argparse
+import re
 import time
 from collections import Counter
 from pathlib import Path
@@ -37,6 +38,21 @@ def task_file(folder: Path, category: str, n: int, seed: int) -> str:
         print(f"generating {n} hard {category} test tasks -> {path}", flush=True)
         save_tasks(generate_tasks(category, "hard", "test", n, seed=seed, progress=True), path)
     return str(path)
+
+
+STRETCH = re.compile(r"an edge stretched ([0-9.]+)x, limit ([0-9.]+)")
+
+
+def stretch_faults(results) -> list[str]:
+    """One line per row whose motions met the stretch limit (from its ``faults``): the
+    rows a higher ``faults: {max_stretch}`` could change; a row without one runs the same."""
+    lines = []
+    for r in results:
+        hits = STRETCH.findall(r.faults)
+        if hits:
+            worst = ", ".join(f"{float(x):g}x/{float(lim):g}" for x, lim in hits)
+            lines.append(f"  task {r.index:>3} {r.start:<9} {'ok    ' if r.success else 'failed'} {worst}")
+    return lines
 
 
 def _tile(path: Path, label: str):
@@ -126,6 +142,9 @@ def main() -> None:
         cells = ", ".join(f"{k} {100 * v['success']:.1f}%" for k, v in summary.items())
         # Rows per start, not distinct indices: CSVs of two task sets joined repeat indices.
         tasks = max(Counter(r.start for r in results).values(), default=0)
+        faults = stretch_faults(results)
+        if faults:
+            print(f"rows that met the stretch limit ({len(faults)}; each fault as stretch/limit):", *faults, sep="\n")
         print(f"fold success (R_unf <= {args.threshold}) on {tasks} tasks: {cells}")
         return
     args.tasks_dir.mkdir(parents=True, exist_ok=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import re
 import subprocess
@@ -90,7 +91,6 @@ def test_a_fold_tables_views_keep_the_true_keypoints_for_keypoint_funnelled(tmp_
     """A fold table run with any detector keeps the simulator's keypoints of each funnelled
     view beside the ones the folds used: bench/keypoint_funnelled.py scores detectors on it,
     each view with its fold's outcome; an older truth-detector run still reads."""
-    import importlib.util
 
     from funnels.robots.base import Observation
     from funnels.robots.sim.camera import CameraConfig, make_camera
@@ -115,6 +115,20 @@ def test_a_fold_tables_views_keep_the_true_keypoints_for_keypoint_funnelled(tmp_
     (images / "003_funnel_truth_keypoints.json").unlink()  # a session 10 run: the folds used the truth
     save_fold_images(images, FoldResult(3, "funnel"), before.rgb, before.rgb, {**learned, "detector": "truth"}, before.depth)
     assert [t for t, *_ in bench.views(tmp_path)] == [3]
+
+
+def test_the_fold_tables_summary_lists_the_rows_a_higher_stretch_limit_could_change(tmp_path: Path) -> None:
+    faults = ("Fling: the cloth blew up (an edge stretched 12.1x, limit 12.0) at t=2.31 s (lift); restored the last "
+              "good state | Fling is infeasible: left arm cannot reach [0.3, -0.1, 0.3]")
+    rows = [FoldResult(0, "funnel", faults=faults), FoldResult(1, "funnel", success=True, faults="Fling: grasp missed"),
+            FoldResult(2, "funnel", success=True, faults="the cloth blew up (an edge stretched 110.4x, limit 15.5) at t=0.2 s")]
+    back = read_fold_results(write_fold_results(rows, tmp_path))  # as --summarise reads them
+    spec = importlib.util.spec_from_file_location("fold_table", REPO / "bench" / "fold_table.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    lines = bench.stretch_faults(back)
+    assert len(lines) == 2 and "task   0" in lines[0] and "failed 12.1x/12" in lines[0]
+    assert "task   2" in lines[1] and "ok" in lines[1] and "110.4x/15.5" in lines[1]
 
 
 def test_reference_folds_are_found_by_task_file_content_not_path(tmp_path: Path) -> None:
