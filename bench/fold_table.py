@@ -50,8 +50,8 @@ def stretch_faults(results) -> list[str]:
     for r in results:
         hits = STRETCH.findall(r.faults)
         if hits:
-            worst = ", ".join(f"{float(x):g}x/{float(lim):g}" for x, lim in hits)
-            lines.append(f"  task {r.index:>3} {r.start:<9} {'ok    ' if r.success else 'failed'} {worst}")
+            met = ", ".join(f"{float(x):g}x/{float(lim):g}" for x, lim in hits)
+            lines.append(f"  task {r.index:>3} {r.start:<9} {'ok    ' if r.success else 'failed'} {met}")
     return lines
 
 

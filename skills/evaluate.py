@@ -454,17 +454,13 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         if images:  # the reference fold, as the camera would see it (the row resets the garment)
             sim.world.set_vertices(reference)
             _save_image(Path(images) / f"{index:03d}_reference.png", sim.observe().rgb)
-        started, unfolding = sim.start, [True]
-
-        def start_counted(action: Any) -> Any:
-            motions.append(started(action))
-            result.steps += unfolding[0]  # count the unfolding actions
-            return motions[-1]
-
-        sim.start = start_counted
-        unfolded = unless_interrupted(runner.run(trees["reset" if start == "crumpled" else "unfold"], sim, NullLog(),
-                                   max_ticks=200_000))
-        unfolding[0] = False
+        started = sim.start
+        sim.start = lambda action: motions.append(started(action)) or motions[-1]
+        try:
+            unfolded = unless_interrupted(runner.run(trees["reset" if start == "crumpled" else "unfold"], sim,
+                                                     NullLog(), max_ticks=200_000))
+        finally:
+            result.steps = len(motions)  # the unfolding actions (so far, if it broke)
         before = sim.observe()
         result.iou = measure(before, pose)["iou"]
         used = None  # the keypoints the folds were planned from
