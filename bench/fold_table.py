@@ -21,11 +21,11 @@ can be made in several sittings and Ctrl-C loses only the folds running.
 from __future__ import annotations
 
 import argparse
-import re
 import time
 from collections import Counter
 from pathlib import Path
 
+from funnels.robots.sim.primitives import STRETCH_FAULT_PATTERN
 from funnels.skills import evaluate
 from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD
 
@@ -40,15 +40,12 @@ def task_file(folder: Path, category: str, n: int, seed: int) -> str:
     return str(path)
 
 
-STRETCH = re.compile(r"an edge stretched ([0-9.]+)x, limit ([0-9.]+)")
-
-
 def stretch_faults(results) -> list[str]:
     """One line per row whose motions met the stretch limit (from its ``faults``): the
     rows a higher ``faults: {max_stretch}`` could change; a row without one runs the same."""
     lines = []
     for r in results:
-        hits = STRETCH.findall(r.faults)
+        hits = STRETCH_FAULT_PATTERN.findall(r.faults)
         if hits:
             met = ", ".join(f"{float(x):g}x/{float(lim):g}" for x, lim in hits)
             lines.append(f"  task {r.index:>3} {r.start:<9} {'ok    ' if r.success else 'failed'} {met}")

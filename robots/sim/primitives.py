@@ -15,6 +15,7 @@ that nothing touches does not move (the arms' links are not in the physics world
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -25,6 +26,11 @@ from ..plans import Plan
 
 if TYPE_CHECKING:  # the backend passes itself; no import cycle at run time
     from .backend import SimBackend
+
+
+# A stretch fault's words, and their parser (bench/fold_table.py reads them back from rows).
+STRETCH_FAULT = "an edge stretched {stretch:.1f}x, limit {limit:.1f}"
+STRETCH_FAULT_PATTERN = re.compile(r"an edge stretched ([0-9.]+)x, limit ([0-9.]+)")
 
 
 @dataclass
@@ -145,7 +151,7 @@ class ClothMonitor:
         stretch = self.stretch(v)
         limit = max(lim.max_stretch, lim.stuck_growth * self.stretch_at_start)
         if stretch > limit:
-            return ClothFault(f"the cloth blew up (an edge stretched {stretch:.1f}x, limit {limit:.1f})", True)
+            return ClothFault(f"the cloth blew up ({STRETCH_FAULT.format(stretch=stretch, limit=limit)})", True)
         hx, hy = b.world.config.table_half
         out = (np.abs(v[:, 0]) > hx + lim.off_table) | (np.abs(v[:, 1]) > hy + lim.off_table) | (v[:, 2] < lim.min_z)
         if out.any():
