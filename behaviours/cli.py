@@ -134,8 +134,9 @@ def _parser() -> argparse.ArgumentParser:
                         "as trees/subtrees/funnel_keypoints.yaml")
     f.add_argument("--until-iou", type=float, metavar="IOU",
                    help="IoU at which the funnel and fling rows stop (default 0.75, as the trees' funnel_keypoints)")
-    f.add_argument("--detector", default="template", choices=["template", "learned", "truth"],
-                   help="keypoint detector the folds use")
+    f.add_argument("--detector", default="template", type=detector_list,
+                   help="keypoint detector the folds use: template, learned or truth; or several, comma-separated, "
+                        "tried in order (learned,template: the template where the learned one refuses)")
     which = f.add_mutually_exclusive_group()
     which.add_argument("--n", type=int, help="only the first N tasks")
     which.add_argument("--only", type=task_list, metavar="I,J,...", help="only these tasks (indices in the file)")
@@ -322,6 +323,16 @@ def task_list(text: str) -> list[int]:
     if not indices or min(indices) < 0:
         raise argparse.ArgumentTypeError(f"expected comma-separated task indices (e.g. 5,7,9), got {text!r}")
     return indices
+
+
+def detector_list(text: str) -> str:
+    """``--detector learned,template``: a detector, or a chain tried in order."""
+    from funnels.skills.evaluate import detector_chain
+
+    try:
+        return ",".join(detector_chain(text))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def policy_spec(text: str) -> Any:

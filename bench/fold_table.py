@@ -25,6 +25,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from funnels.behaviours.cli import detector_list
 from funnels.robots.sim.primitives import STRETCH_FAULT_PATTERN
 from funnels.skills import evaluate
 from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD
@@ -108,8 +109,9 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=50, help="tasks (the first N of a 50-task file; more: a bigger file)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--policy", default="expert")
-    parser.add_argument("--detector", default="template", choices=("template", "learned", "truth"),
-                        help="keypoint detector (truth: the sim's, to tell keypoint error from the fold's own)")
+    parser.add_argument("--detector", default="template", type=detector_list,
+                        help="keypoint detector (truth: the sim's, to tell keypoint error from the fold's own), "
+                             "or a comma-separated chain tried in order (learned,template)")
     parser.add_argument("--starts", default=",".join(evaluate.FOLD_STARTS))
     parser.add_argument("--only", help="comma-separated task indices to run instead of the first N (e.g. 5,7,9)")
     parser.add_argument("--seed", type=int, default=0)

@@ -349,7 +349,7 @@ root:
                 max_steps: {steps}
                 policy: {policy}
                 metrics: "{{funnel}}"
-            - detect_keypoints: {{detector: {detector}, keypoints: "{{keypoints}}"}}
+{detect}
 """
 """The funnel row: trees/subtrees/funnel_keypoints.yaml (what fold_shirt.yaml runs) with
 the evaluation's policy, steps and detector."""
@@ -361,7 +361,31 @@ root:
 {detect}
 {folds}
 """
-DETECT = '    - detect_keypoints: {{detector: {detector}, keypoints: "{{keypoints}}"}}'
+KEYPOINT_DETECTORS = ("template", "learned", "truth")
+
+
+def detector_chain(spec: str) -> list[str]:
+    """The detectors of ``spec``, tried in this order (``"learned,template"``: the learned
+    one, and the template where the learned one refuses)."""
+    names = [name.strip() for name in spec.split(",")]
+    unknown = [name for name in names if name not in KEYPOINT_DETECTORS]
+    if unknown or len(set(names)) != len(names):
+        raise ValueError(f"detector {spec!r}: expected one of {', '.join(KEYPOINT_DETECTORS)}, or several "
+                         f"comma-separated, each once, tried in order")
+    return names
+
+
+def detect_step(spec: str, indent: int) -> str:
+    """The keypoint step of an evaluation tree, as a sequence item at ``indent``: one
+    ``detect_keypoints``, or a selector trying a chain of detectors in order."""
+    def detect(name: str) -> str:
+        return f'- detect_keypoints: {{detector: {name}, keypoints: "{{keypoints}}"}}'
+
+    names, pad = detector_chain(spec), " " * indent
+    if len(names) == 1:
+        return pad + detect(names[0])
+    children = "\n".join(f"{pad}      {detect(name)}" for name in names)
+    return f"{pad}- selector:\n{pad}    name: keypoints\n{pad}    children:\n{children}"
 
 MEASURE_TREE = """
 name: eval_measure
@@ -385,6 +409,7 @@ class FoldResult:
     iou: float = math.nan  # of the garment when the fold began
     steps: int = 0  # unfolding actions taken
     fold_error: str = ""  # why the fold skills refused or failed ("" when they ran)
+    detector: str = ""  # whose keypoints the folds were planned from (a chain's first that found them)
     place_error: float = math.nan  # the last fold: farthest its let-go cloth came to rest from the release (m)
     faults: str = ""  # every refused motion's reason and every cloth fault gone on from, " | "-joined (what a
     # FaultLimits change could alter: a row without a stretch fault is the same under a higher limit)
@@ -435,13 +460,14 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     texts = {
         "reset": RESET_TREE.format(tasks=tasks, index=index),
         "unfold": FUNNEL_KEYPOINTS_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until,
-                                               steps=steps, policy=json.dumps(policy), detector=detector,
+                                               steps=steps, policy=json.dumps(policy),
+                                               detect=detect_step(detector, 12),
                                                attempts=funnel_attempts) if funnel_row else
         FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, steps=fling_steps,
                            until=until, policy=json.dumps(policy), primitives="fling"),
         "measure": MEASURE_TREE.format(target=json.dumps(target), category=category),
     }
-    fold_text = FOLD_TREE.format(detect="" if funnel_row else DETECT.format(detector=detector), folds=folds)
+    fold_text = FOLD_TREE.format(detect="" if funnel_row else detect_step(detector, 4), folds=folds)
     pose = Target.model_validate(target).pose()
     t0 = time.monotonic()
     result = FoldResult(index, start)
@@ -471,6 +497,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
             fold_tree = tree_from_text(fold_text, "fold", overrides={"keypoints": keypoints} if funnel_row else None)
             folded = unless_interrupted(runner.run(fold_tree, sim, NullLog(), max_ticks=200_000))
             used = py_trees.blackboard.Blackboard.storage.get("/keypoints")  # before the next tree clears it
+            result.detector = (used or {}).get("detector", "")
             if folded.status != "SUCCESS":
                 result.fold_error = folded.reason
             else:  # the last motion was the last fold's

@@ -230,8 +230,8 @@ def test_the_funnel_row_runs_what_fold_shirt_runs() -> None:
     defaults = {k: v.default for k, v in inspect.signature(evaluate.run_fold_episode).parameters.items()}
     text = evaluate.FUNNEL_KEYPOINTS_TREE.format(
         target="{x: 0, y: 0, theta: 0}", tasks="t.npz", index=0, until=json.dumps({"iou": defaults["stop_iou"]}),
-        steps=defaults["steps"], policy=json.dumps(defaults["policy"]), detector=defaults["detector"],
-        attempts=defaults["funnel_attempts"])
+        steps=defaults["steps"], policy=json.dumps(defaults["policy"]),
+        detect=evaluate.detect_step(defaults["detector"], 12), attempts=defaults["funnel_attempts"])
     row = yaml.safe_load(text)["root"]["sequence"][1]["retry"]
     sub = yaml.safe_load((REPO / "trees/subtrees/funnel_keypoints.yaml").read_text())
     args = {k: v.get("default") for k, v in sub["args"].items()}
@@ -245,6 +245,26 @@ def test_the_funnel_row_runs_what_fold_shirt_runs() -> None:
     assert f_row["policy"] == f_sub["policy"]
     assert set(f_row) - {"name"} == set(f_sub) - {"name"}
     assert detect_row == detect_sub
+
+
+def test_a_detector_chain_is_a_selector_trying_them_in_order_and_a_bad_one_is_one_line(tmp_path: Path,
+                                                                                      capsys) -> None:
+    import yaml
+
+    from funnels.skills import evaluate
+
+    step = yaml.safe_load(evaluate.detect_step("learned,template", 0))[0]
+    detectors = [child["detect_keypoints"]["detector"] for child in step["selector"]["children"]]
+    assert detectors == ["learned", "template"]
+    assert list(yaml.safe_load(evaluate.detect_step("truth", 0))[0]) == ["detect_keypoints"]
+    tasks = tmp_path / "t.npz"
+    tasks.write_bytes(b"")
+    for bad in ("learned,learned", "learned,templat"):
+        with pytest.raises(SystemExit) as exited:  # argparse's own exit for a bad option value
+            main(["eval", "fold", "--tasks", str(tasks), "--detector", bad])
+        assert exited.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]  # after argparse's usage lines
+        assert "--detector" in err and bad in err and "template, learned, truth" in err
 
 
 def test_unknown_start_is_one_line_naming_the_choices(tmp_path: Path, capsys) -> None:

@@ -239,6 +239,27 @@ def test_the_behaviour_writes_the_blackboard_entry_in_a_tree(sim, tmp_path: Path
     assert "privileged state 'keypoints'" in result.reason
 
 
+def test_a_selector_falls_back_on_the_template_where_the_learned_detector_refuses(sim, tmp_path: Path) -> None:
+    """subtrees/funnel_keypoints.yaml's pattern: the learned detector first, the template
+    where it refuses (here made to refuse: no view reaches a mean confidence of 1)."""
+    tree = tmp_path / "kp.yaml"
+    text = """
+        name: kp
+        report: [keypoints]
+        root:
+          selector:
+            - detect_keypoints: {{detector: learned, min_confidence: {confidence}}}
+            - detect_keypoints: {{detector: template}}
+    """
+    obs = observe(sim, TEST_SHIRTS[1], POSES[1])
+    for confidence, used in ((1.0, "template"), (0.1, "learned")):
+        tree.write_text(textwrap.dedent(text.format(confidence=confidence)))
+        result = runner.run(load_tree(tree), sim, _NoLog())
+        assert result.status == "SUCCESS", result.reason
+        kp = result.report["keypoints"]
+        assert kp["detector"] == used and max(errors(kp, obs).values()) < LEARNED_TOLERANCE_M
+
+
 class _NoLog:
     """The tick log's interface, recording nothing."""
 
