@@ -44,6 +44,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("funnels: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # `funnels list | head`: the reader left; stop quietly, as shell tools do
+        return stdout_closed()
+
+
+def stdout_closed() -> int:
+    """The exit status once stdout's reader has gone; stdout now goes nowhere, so Python's
+    last flush at exit does not print a BrokenPipeError of its own."""
+    import os
+
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return EXIT_FAILURE
 
 
 EVAL_CONFIG_HELP = ("sim backend settings (YAML, as `funnels run --config`) for every episode; part of the "

@@ -25,7 +25,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from funnels.behaviours.cli import detector_list
+from funnels.behaviours.cli import detector_list, stdout_closed
 from funnels.robots.sim.primitives import STRETCH_FAULT_PATTERN
 from funnels.skills import evaluate
 from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD
@@ -177,4 +177,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except BrokenPipeError:  # `--summarise F | head`
+        raise SystemExit(stdout_closed()) from None

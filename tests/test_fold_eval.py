@@ -131,6 +131,18 @@ def test_the_fold_tables_summary_lists_the_rows_a_higher_stretch_limit_could_cha
     assert "task   2" in lines[1] and "ok" in lines[1] and "110.4x/15.5" in lines[1]
 
 
+def test_a_summary_piped_into_a_reader_that_leaves_ends_without_a_traceback(tmp_path: Path) -> None:
+    """`fold_table.py --summarise F | head` and `funnels list | head`: the reader closes the
+    pipe (here before anything is written), and the command stops quietly."""
+    path = write_fold_results(rows(), tmp_path)
+    for command in ([sys.executable, str(REPO / "bench" / "fold_table.py"), "--summarise", str(path)],
+                    [sys.executable, "-m", "funnels.behaviours.cli", "list"]):
+        proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
+        proc.stdout.close()
+        err = proc.stderr.read().decode()
+        assert proc.wait(timeout=120) == 1 and "Traceback" not in err and "BrokenPipe" not in err, err
+
+
 def test_reference_folds_are_found_by_task_file_content_not_path(tmp_path: Path) -> None:
     from funnels.skills.evaluate import reference_path
 
