@@ -53,6 +53,14 @@ def stretch_faults(results) -> list[str]:
     return lines
 
 
+def detectors_used(results) -> str:
+    """Whose keypoints the folds were planned from, counted with their successes (a chain
+    of detectors: how often each one's were used): "learned 44 (40 ok), template 2 (1 ok)"."""
+    used = Counter(r.detector for r in results if r.detector)
+    ok = Counter(r.detector for r in results if r.detector and r.success)
+    return ", ".join(f"{name} {n} ({ok[name]} ok)" for name, n in used.most_common())
+
+
 def _tile(path: Path, label: str):
     import cv2
     import numpy as np
@@ -144,6 +152,8 @@ def main() -> None:
         faults = stretch_faults(results)
         if faults:
             print(f"rows that met the stretch limit ({len(faults)}; each fault as stretch/limit):", *faults, sep="\n")
+        if detectors_used(results):
+            print(f"folds planned from the keypoints of: {detectors_used(results)}")
         print(f"fold success (R_unf <= {args.threshold}) on {tasks} tasks: {cells}")
         return
     args.tasks_dir.mkdir(parents=True, exist_ok=True)

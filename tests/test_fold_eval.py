@@ -131,6 +131,17 @@ def test_the_fold_tables_summary_lists_the_rows_a_higher_stretch_limit_could_cha
     assert "task   2" in lines[1] and "ok" in lines[1] and "110.4x/15.5" in lines[1]
 
 
+def test_the_fold_tables_summary_counts_whose_keypoints_the_folds_used(tmp_path: Path) -> None:
+    rows = [FoldResult(0, "funnel", success=True, detector="learned"), FoldResult(1, "funnel", detector="learned"),
+            FoldResult(2, "funnel", success=True, detector="template"), FoldResult(3, "funnel", fold_error="refused")]
+    back = read_fold_results(write_fold_results(rows, tmp_path))
+    spec = importlib.util.spec_from_file_location("fold_table", REPO / "bench" / "fold_table.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.detectors_used(back) == "learned 2 (1 ok), template 1 (1 ok)"
+    assert bench.detectors_used(read_fold_results(write_fold_results(rows[3:], tmp_path))) == ""
+
+
 def test_a_summary_piped_into_a_reader_that_leaves_ends_without_a_traceback(tmp_path: Path) -> None:
     """`fold_table.py --summarise F | head` and `funnels list | head`: the reader closes the
     pipe (here before anything is written), and the command stops quietly."""
