@@ -87,6 +87,13 @@ class CanonicalizeAlign(FunnelsBehaviour):
         self.until = Until.model_validate(self.read("until"))
         self.steps = 0
         self.refused: list[Action] = []
+        # A re-run right after one that ended on refusals starts on the cloth those actions
+        # left as they found it: the policy is told them until an action runs (not counted
+        # against max_refusals), or a retry's first fling repeats the last one refused (measured
+        # on the folding table). Only while the cloth's mask is still the one they were refused on.
+        self.inherited, self.inherited_mask = getattr(self, "ended_on_refusals", ([], None))
+        self.ended_on_refusals: tuple[list[Action], np.ndarray | None] = ([], None)
+        self.mask: np.ndarray | None = None  # the cloth as last measured
         self.motion: Any = None
         self.action: Action | None = None
         self.goal_cache: dict[int, np.ndarray] = {}
@@ -105,9 +112,11 @@ class CanonicalizeAlign(FunnelsBehaviour):
                 self.refused.append(self.action)  # type: ignore[arg-type]
                 self.log.text("tree/log", f"{self.name}: action refused: {motion.reason}", level="WARN")
                 if len(self.refused) >= self.params.max_refusals:  # type: ignore[attr-defined]
+                    self.ended_on_refusals = (self.known_refused(), self.mask)
                     raise SkillError(f"the backend refused {len(self.refused)} actions in a row; last: {motion.reason}")
             else:
                 self.refused.clear()
+                self.inherited = []
                 self.steps += 1
                 if isinstance(self.action, Fling):
                     self.fresh_fling = False  # the retry's fling has changed the garment
@@ -116,6 +125,8 @@ class CanonicalizeAlign(FunnelsBehaviour):
     def step(self) -> Status:
         obs = self.backend.observe()
         metrics = self.measure(obs)
+        if self.inherited and not same_cloth(self.inherited_mask, self.mask):
+            self.inherited = []  # something moved it since: the refusals say nothing about it now
         # A retry after a later node failed (keypoints not found on a converged garment)
         # must change the garment: its fresh fling comes before the convergence test.
         if self.converged(metrics) and not self.fresh_fling:
@@ -126,7 +137,7 @@ class CanonicalizeAlign(FunnelsBehaviour):
                              f"best {self.best_iou:.3f})")
         try:
             primitives = ("fling",) if self.fling_next() else self.primitives
-            self.action = self.policy.act(obs, self.target, primitives=primitives, refused=self.refused,
+            self.action = self.policy.act(obs, self.target, primitives=primitives, refused=self.known_refused(),
                                           feasible=getattr(self.backend, "check", None))
         except ValueError as exc:
             raise SkillError(f"the {self.policy.name} policy found no action: {exc}") from None
@@ -142,7 +153,7 @@ class CanonicalizeAlign(FunnelsBehaviour):
                 self.goal_cache[size] = goal_mask(obs, self.target)
             except ValueError as exc:
                 raise SkillError(str(exc)) from None
-        mask = observed_mask(obs)
+        mask = self.mask = observed_mask(obs)
         metrics = measure(obs, self.target, goal=self.goal_cache[size], mask=mask)
         if metrics["iou"] > self.best_iou + 0.01:
             self.progress_step = max(self.progress_step, self.steps)
@@ -166,7 +177,8 @@ class CanonicalizeAlign(FunnelsBehaviour):
         or undo what a fling laid out, and a fresh fling from a spread garment recovers)."""
         if "fling" not in self.primitives:
             return False
-        if self.fresh_fling and not (self.refused and isinstance(self.refused[-1], Fling)):
+        refused = self.known_refused()
+        if self.fresh_fling and not (refused and isinstance(refused[-1], Fling)):
             # Until one runs; after a refused fling the policy may recentre first (with
             # flings only, every retry whose flings were out of reach ended on three refusals).
             return True
@@ -175,6 +187,10 @@ class CanonicalizeAlign(FunnelsBehaviour):
             return False
         self.progress_step = self.steps + 1  # the fling's own result gets ``after`` steps too
         return True
+
+    def known_refused(self) -> list[Action]:
+        """The actions refused on the cloth as it lies now, oldest first."""
+        return self.inherited + self.refused
 
     def converged(self, m: dict[str, Any]) -> bool:
         u = self.until
@@ -205,3 +221,11 @@ class CanonicalizeAlign(FunnelsBehaviour):
         if self.motion is not None and new_status == Status.INVALID:
             self.motion.cancel()  # pre-empted mid-motion: release and stop
             self.motion = None
+
+
+def same_cloth(before: np.ndarray | None, now: np.ndarray | None, min_iou: float = 0.98) -> bool:
+    """Whether two cloth masks show the cloth where it was (a refused action leaves it so)."""
+    if before is None or now is None or before.shape != now.shape:
+        return False
+    union = np.logical_or(before, now).sum()
+    return bool(union) and np.logical_and(before, now).sum() / union >= min_iou

@@ -180,6 +180,71 @@ def test_a_retry_whose_fresh_fling_is_refused_may_recentre(tmp_path: Path, monke
     assert [type(a).__name__ for a in backend.actions] == ["Fling", "PickPlace", "Fling"]
 
 
+class _RefusesFirst(_FlingsOutOfReach):
+    """Refuses the first ``refuse`` actions before anything moves; ``moved``: the cloth
+    lies elsewhere once those are refused (its image changes), as if something else moved it."""
+
+    def __init__(self, refuse: int, moved: bool = False) -> None:
+        super().__init__()
+        self.refuse, self.moved = refuse, moved
+
+    def observe(self):
+        obs = super().observe()
+        n = obs.rgb.shape[0]
+        shift = n // 4 if self.moved and len(self.actions) >= self.refuse else 0
+        obs.rgb[n // 4 + shift: n // 2 + shift, n // 4: n // 2] = (200, 30, 30)  # the cloth, on a black table
+        return obs
+
+    def start(self, action):
+        from funnels.robots.base import DoneMotion, MotionStatus
+
+        self.actions.append(action)
+        if len(self.actions) <= self.refuse:
+            return DoneMotion(MotionStatus.FAILURE, f"{type(action).__name__}: refused")
+        return NullBackend.start(self, action)
+
+
+class RefusalsSeen:
+    """Drags (flings when only flings are allowed); remembers how many refusals each call was told."""
+
+    name = "refusals_seen"
+    last_info: dict = {}
+    told: list = []
+
+    def act(self, obs, target, *, primitives=("fling", "pick_place"), refused=(), **_):
+        RefusalsSeen.told.append(len(refused))
+        if "pick_place" not in primitives:
+            return Fling(left=(-0.1, 0.2, 0.0), right=(0.1, 0.2, 0.0))
+        return PickPlace(pick=(0.0, 0.0, 0.0), place=(0.0, 0.1, 0.0))
+
+
+@pytest.mark.parametrize("moved", [False, True])
+def test_a_retry_after_three_refusals_starts_knowing_them_while_the_cloth_lies_as_refused(
+        tmp_path: Path, monkeypatch, moved: bool) -> None:
+    """The first run ends on three refused drags; the retry's first action is chosen knowing
+    them (else its first fling repeated the last refused one, on the folding table), and a
+    fresh count of refusals; once an action runs, or when the cloth was moved, it is told none."""
+    from funnels.skills.policies import _POLICIES
+
+    monkeypatch.setitem(_POLICIES, "refusals_seen", f"{__name__}:RefusalsSeen")
+    monkeypatch.setattr(RefusalsSeen, "told", [])
+    path = tree(tmp_path, """
+        name: refunnel
+        root:
+          retry:
+            attempts: 2
+            child:
+              canonicalize_align: {until: {iou: 1.0}, max_steps: 2, policy: refusals_seen, metrics: "{funnel}",
+                                   refling_after: null}
+    """)
+    backend = _RefusesFirst(3, moved=moved)
+    result = runner.run(load_tree(path), backend, NullLog())
+    assert "not converged after 2 steps" in result.reason  # the retry ran its two steps: its count began at 0
+    first_run, retry = RefusalsSeen.told[:3], RefusalsSeen.told[3:]
+    assert first_run == [0, 1, 2]
+    assert retry == ([0, 0] if moved else [3, 0])
+
+
 def test_without_a_goal_the_skill_fails_with_the_reason(tmp_path: Path) -> None:
     path = tree(tmp_path, """
         name: t
