@@ -43,12 +43,14 @@ def task_file(folder: Path, category: str, n: int, seed: int) -> str:
 
 def stretch_faults(results) -> list[str]:
     """One line per row whose motions met the stretch limit (from its ``faults``): the
-    rows a higher ``faults: {max_stretch}`` could change; a row without one runs the same."""
+    rows a higher ``faults: {max_stretch}`` could change; a row without one runs the same.
+    Each fault as stretch/limit, and the stretch 0.05 s before where the row recorded it."""
     lines = []
     for r in results:
         hits = STRETCH_FAULT_PATTERN.findall(r.faults)
         if hits:
-            met = ", ".join(f"{float(x):g}x/{float(lim):g}" for x, lim in hits)
+            met = ", ".join(f"{float(x):g}x/{float(lim):g}" + (f" (from {float(before):g}x)" if before else "")
+                            for x, lim, before, _ in hits)
             lines.append(f"  task {r.index:>3} {r.start:<9} {'ok    ' if r.success else 'failed'} {met}")
     return lines
 

@@ -121,14 +121,15 @@ def test_the_fold_tables_summary_lists_the_rows_a_higher_stretch_limit_could_cha
     faults = ("Fling: the cloth blew up (an edge stretched 12.1x, limit 12.0) at t=2.31 s (lift); restored the last "
               "good state | Fling is infeasible: left arm cannot reach [0.3, -0.1, 0.3]")
     rows = [FoldResult(0, "funnel", faults=faults), FoldResult(1, "funnel", success=True, faults="Fling: grasp missed"),
-            FoldResult(2, "funnel", success=True, faults="the cloth blew up (an edge stretched 110.4x, limit 15.5) at t=0.2 s")]
+            FoldResult(2, "funnel", success=True, faults="the cloth blew up (an edge stretched 110.4x, limit 15.5; "
+                                                          "3.2x 0.05 s before) at t=0.2 s")]
     back = read_fold_results(write_fold_results(rows, tmp_path))  # as --summarise reads them
     spec = importlib.util.spec_from_file_location("fold_table", REPO / "bench" / "fold_table.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     lines = bench.stretch_faults(back)
     assert len(lines) == 2 and "task   0" in lines[0] and "failed 12.1x/12" in lines[0]
-    assert "task   2" in lines[1] and "ok" in lines[1] and "110.4x/15.5" in lines[1]
+    assert "task   2" in lines[1] and "ok" in lines[1] and "110.4x/15.5 (from 3.2x)" in lines[1]
 
 
 def test_the_fold_tables_summary_counts_whose_keypoints_the_folds_used(tmp_path: Path) -> None:

@@ -690,7 +690,8 @@ def test_a_motion_may_start_from_an_edge_stretched_near_the_limit(backend: SimBa
     caught[i] = v[j] + (v[i] - v[j]) * 12.5  # its edges stretched over the 12x limit
     start = mon.stretch(caught)
     mon.reset(v)
-    assert f"stretched {start:.1f}x, limit 12.0" in str(mon.after_step(caught))
+    # The stretch a step before is in the words: a jump like this one is a blow-up, not a creep.
+    assert f"stretched {start:.1f}x, limit 12.0; {mon.stretch(v):.1f}x 0.004 s before" in str(mon.after_step(caught))
     mon.reset(caught)  # restored there, or a motion begins there
     assert mon.after_step(caught) is None
     worse = v.copy()

@@ -14,6 +14,7 @@ that nothing touches does not move (the arms' links are not in the physics world
 
 from __future__ import annotations
 
+import collections
 import math
 import re
 from dataclasses import dataclass
@@ -29,8 +30,10 @@ if TYPE_CHECKING:  # the backend passes itself; no import cycle at run time
 
 
 # A stretch fault's words, and their parser (bench/fold_table.py reads them back from rows).
-STRETCH_FAULT = "an edge stretched {stretch:.1f}x, limit {limit:.1f}"
-STRETCH_FAULT_PATTERN = re.compile(r"an edge stretched ([0-9.]+)x, limit ([0-9.]+)")
+# The stretch a moment before tells an edge creeping past the limit from a blow-up.
+STRETCH_FAULT = "an edge stretched {stretch:.1f}x, limit {limit:.1f}; {before:.1f}x {ago:.3f} s before"
+STRETCH_FAULT_PATTERN = re.compile(r"an edge stretched ([0-9.]+)x, limit ([0-9.]+)(?:; ([0-9.]+)x ([0-9.]+) s before)?")
+STRETCH_LOOKBACK = 12  # steps (0.05 s at the world's 1/240 s)
 
 
 @dataclass
@@ -114,6 +117,7 @@ class ClothMonitor:
         self._since_good = 0
         self._fast = 0
         self.stretch_at_start = 0.0
+        self.recent_stretch: collections.deque[float] = collections.deque(maxlen=STRETCH_LOOKBACK)
 
     def reset(self, positions: np.ndarray, settled: bool = True) -> None:
         self.begin_motion(positions)
@@ -129,6 +133,8 @@ class ClothMonitor:
         """A motion (or a restored state) starts from ``positions``: the stretch limit
         allows for what is already there."""
         self.stretch_at_start = self.stretch(positions)
+        self.recent_stretch.clear()
+        self.recent_stretch.append(self.stretch_at_start)
 
     def stretch(self, v: np.ndarray) -> float:
         """The largest edge length over rest length."""
@@ -149,9 +155,12 @@ class ClothMonitor:
         if self._fast >= lim.speed_steps:
             return ClothFault(f"the cloth blew up (a vertex moved at {vmax:.1f} m/s, limit {lim.max_speed})", True)
         stretch = self.stretch(v)
+        before, ago = self.recent_stretch[0], len(self.recent_stretch) * dt
+        self.recent_stretch.append(stretch)
         limit = max(lim.max_stretch, lim.stuck_growth * self.stretch_at_start)
         if stretch > limit:
-            return ClothFault(f"the cloth blew up ({STRETCH_FAULT.format(stretch=stretch, limit=limit)})", True)
+            words = STRETCH_FAULT.format(stretch=stretch, limit=limit, before=before, ago=ago)
+            return ClothFault(f"the cloth blew up ({words})", True)
         hx, hy = b.world.config.table_half
         out = (np.abs(v[:, 0]) > hx + lim.off_table) | (np.abs(v[:, 1]) > hy + lim.off_table) | (v[:, 2] < lim.min_z)
         if out.any():
