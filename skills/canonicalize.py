@@ -56,7 +56,8 @@ class CanonicalizeParams(BaseModel):
                                  "the policy may act otherwise first, e.g. drag the garment closer)")
     refling_after: int | None = Field(1, ge=1, description="steps without a better IoU after which the next "
                                       "action is a fling (corrections that stall or undo a fling's work); null: never")
-    metrics: str = Output("{funnel}", description="written each step: iou, coverage, r_* (sim), steps")
+    metrics: str = Output("{funnel}", description="written each step: iou, coverage, r_* (sim), steps, "
+                                                  "attempt (1, 2, ... under a retry)")
 
     @field_validator("policy")
     @classmethod
@@ -158,7 +159,7 @@ class CanonicalizeAlign(FunnelsBehaviour):
         if metrics["iou"] > self.best_iou + 0.01:
             self.progress_step = max(self.progress_step, self.steps)
         self.best_iou = max(self.best_iou, metrics["iou"])
-        metrics.update(steps=self.steps, best_iou=self.best_iou)
+        metrics.update(steps=self.steps, best_iou=self.best_iou, attempt=self.runs)  # runs: 1, 2, ... under a retry
         if len(self.history) > self.steps:  # re-measured after a refused action
             self.history.pop()
         self.history.append(dict(metrics))  # history[k]: the state after k actions

@@ -408,6 +408,7 @@ class FoldResult:
     flipped: bool = False  # the fold lay flipped over, measured against the reference turned over
     iou: float = math.nan  # of the garment when the fold began
     steps: int = 0  # unfolding actions taken
+    attempts: int = 0  # funnels run (the funnel row: each after the first from a fresh fling)
     fold_error: str = ""  # why the fold skills refused or failed ("" when they ran)
     detector: str = ""  # whose keypoints the folds were planned from (a chain's first that found them)
     place_error: float = math.nan  # the last fold: farthest its let-go cloth came to rest from the release (m)
@@ -487,6 +488,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
                                                      NullLog(), max_ticks=200_000))
         finally:
             result.steps = len(motions)  # the unfolding actions (so far, if it broke)
+            result.attempts = int((py_trees.blackboard.Blackboard.storage.get("/funnel") or {}).get("attempt", 0))
         before = sim.observe()
         result.iou = measure(before, pose)["iou"]
         used = None  # the keypoints the folds were planned from
@@ -829,7 +831,7 @@ def _resumed_folds(out: Path, run: dict[str, Any], wanted: set[tuple[int, str]])
 
 def read_fold_results(path: Path) -> list[FoldResult]:
     """The rows :func:`write_fold_results` wrote (to re-summarise under another threshold)."""
-    kinds = {"index": int, "steps": int, "success": lambda v: v == "True", "r_unf": float, "r_ca": float,
+    kinds = {"index": int, "steps": int, "attempts": int, "success": lambda v: v == "True", "r_unf": float, "r_ca": float,
              "iou": float, "wall": float, "flipped": lambda v: v == "True", "place_error": float}
     with Path(path).open(newline="") as fh:
         return [FoldResult(**{k: kinds.get(k, str)(v) for k, v in row.items()}) for row in csv.DictReader(fh)]

@@ -230,6 +230,7 @@ def test_a_retry_after_three_refusals_starts_knowing_them_while_the_cloth_lies_a
     monkeypatch.setattr(RefusalsSeen, "told", [])
     path = tree(tmp_path, """
         name: refunnel
+        report: [funnel.attempt]
         root:
           retry:
             attempts: 2
@@ -240,6 +241,7 @@ def test_a_retry_after_three_refusals_starts_knowing_them_while_the_cloth_lies_a
     backend = _RefusesFirst(3, moved=moved)
     result = runner.run(load_tree(path), backend, NullLog())
     assert "not converged after 2 steps" in result.reason  # the retry ran its two steps: its count began at 0
+    assert result.report["funnel.attempt"] == 2  # the metrics say which attempt wrote them
     first_run, retry = RefusalsSeen.told[:3], RefusalsSeen.told[3:]
     assert first_run == [0, 1, 2]
     assert retry == ([0, 0] if moved else [3, 0])
