@@ -154,8 +154,9 @@ def main() -> None:
         faults = stretch_faults(results)
         if faults:
             print(f"rows that met the stretch limit ({len(faults)}; each fault as stretch/limit):", *faults, sep="\n")
-        if detectors_used(results):
-            print(f"folds planned from the keypoints of: {detectors_used(results)}")
+        used = detectors_used(results)
+        if used:
+            print(f"folds planned from the keypoints of: {used}")
         print(f"fold success (R_unf <= {args.threshold}) on {tasks} tasks: {cells}")
         return
     args.tasks_dir.mkdir(parents=True, exist_ok=True)

@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from funnels.behaviours.behaviour import FunnelsBehaviour, SkillError
 from funnels.behaviours.registry import Input, Output, register
+from funnels.perception.metrics import iou
 from funnels.robots.base import Action, Fling, MotionStatus, Observation, PickPlace, Pose2D
 from funnels.skills.measure import goal_mask, measure, observed_mask
 from funnels.skills.policies import PolicySpecError, make_policy, policy_names
@@ -226,7 +227,6 @@ class CanonicalizeAlign(FunnelsBehaviour):
 
 def same_cloth(before: np.ndarray | None, now: np.ndarray | None, min_iou: float = 0.98) -> bool:
     """Whether two cloth masks show the cloth where it was (a refused action leaves it so)."""
-    if before is None or now is None or before.shape != now.shape:
+    if before is None or now is None or before.shape != now.shape or not (before.any() or now.any()):
         return False
-    union = np.logical_or(before, now).sum()
-    return bool(union) and np.logical_and(before, now).sum() / union >= min_iou
+    return iou(before, now) >= min_iou

@@ -361,16 +361,17 @@ root:
 {detect}
 {folds}
 """
-KEYPOINT_DETECTORS = ("template", "learned", "truth")
-
-
 def detector_chain(spec: str) -> list[str]:
     """The detectors of ``spec``, tried in this order (``"learned,template"``: the learned
     one, and the template where the learned one refuses)."""
+    import typing
+
+    from funnels.skills.keypoints import Detector
+
+    known = typing.get_args(Detector)
     names = [name.strip() for name in spec.split(",")]
-    unknown = [name for name in names if name not in KEYPOINT_DETECTORS]
-    if unknown or len(set(names)) != len(names):
-        raise ValueError(f"detector {spec!r}: expected one of {', '.join(KEYPOINT_DETECTORS)}, or several "
+    if any(name not in known for name in names) or len(set(names)) != len(names):
+        raise ValueError(f"detector {spec!r}: expected one of {', '.join(known)}, or several "
                          f"comma-separated, each once, tried in order")
     return names
 
@@ -831,8 +832,8 @@ def _resumed_folds(out: Path, run: dict[str, Any], wanted: set[tuple[int, str]])
 
 def read_fold_results(path: Path) -> list[FoldResult]:
     """The rows :func:`write_fold_results` wrote (to re-summarise under another threshold)."""
-    kinds = {"index": int, "steps": int, "attempts": int, "success": lambda v: v == "True", "r_unf": float, "r_ca": float,
-             "iou": float, "wall": float, "flipped": lambda v: v == "True", "place_error": float}
+    kinds = {"index": int, "steps": int, "attempts": int, "success": lambda v: v == "True", "r_unf": float,
+             "r_ca": float, "iou": float, "wall": float, "flipped": lambda v: v == "True", "place_error": float}
     with Path(path).open(newline="") as fh:
         return [FoldResult(**{k: kinds.get(k, str)(v) for k, v in row.items()}) for row in csv.DictReader(fh)]
 
