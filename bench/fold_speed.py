@@ -42,6 +42,23 @@ from funnels.skills import evaluate
 TARGET = {"x": 0.0, "y": 0.0, "theta": 0.0}
 
 
+def funnel_tree_text(tasks: str, index: int) -> str:
+    """The funnel of fold_shirt.yaml (expert, up to 3 x 10 steps until IoU 0.75, template
+    keypoints) on task ``index``, as the fold table's funnel row runs it."""
+    return evaluate.FUNNEL_KEYPOINTS_TREE.format(target=json.dumps(TARGET), tasks=tasks, index=index,
+                                                 until=json.dumps({"iou": 0.75}), steps=10,
+                                                 policy=json.dumps("expert"),
+                                                 detect=evaluate.detect_step("template", 12), attempts=3)
+
+
+def fold_tree_text(category: str, speed: float) -> str:
+    """Template keypoints, then the category's folds at ``speed``."""
+    from funnels.skills.fold import FOLD_SEQUENCES
+
+    folds = "\n".join(f'    - {n}: {{keypoints: "{{keypoints}}", speed: {speed}}}' for n, _ in FOLD_SEQUENCES[category])
+    return evaluate.FOLD_TREE.format(detect=evaluate.detect_step("template", 4), folds=folds)
+
+
 def funnel_state(tasks: str, index: int, *, out: str) -> int:
     """Funnel task ``index`` as fold_shirt.yaml does, in this (fresh) process, and keep the
     cloth (or why there is none: no fold follows a funnel that failed)."""
@@ -56,10 +73,7 @@ def funnel_state(tasks: str, index: int, *, out: str) -> int:
     t0 = time.monotonic()
     try:
         sim.reset(load_tasks(tasks)[index])
-        text = evaluate.FUNNEL_KEYPOINTS_TREE.format(target=json.dumps(TARGET), tasks=tasks, index=index,
-                                                     until=json.dumps({"iou": 0.75}), steps=10,
-                                                     policy=json.dumps("expert"), detector="template", attempts=3)
-        tree = evaluate.tree_from_text(text, "funnel")
+        tree = evaluate.tree_from_text(funnel_tree_text(tasks, index), "funnel")
         ran = evaluate.unless_interrupted(runner.run(tree, sim, NullLog(), max_ticks=200_000))
         iou = measure(sim.observe(), Target.model_validate(TARGET).pose())["iou"]
         tmp = Path(out) / f"{index:03d}.{os.getpid()}.npz"
@@ -85,7 +99,6 @@ def fold_state(tasks: str, index: int, variant: str, *, variants: dict[str, tupl
     from funnels.robots.sim.tasks import load_tasks
     from funnels.skills.canonicalize import Target
     from funnels.skills.episode import REFERENCE_LIFT, reference_key
-    from funnels.skills.fold import FOLD_SEQUENCES
 
     state = np.load(Path(states) / f"{index:03d}.npz")
     speed, settings = variants[variant]
@@ -103,10 +116,7 @@ def fold_state(tasks: str, index: int, variant: str, *, variants: dict[str, tupl
         motions = []
         started = sim.start
         sim.start = lambda action: (motions.append(started(action)), motions[-1])[1]
-        folds = "\n".join(f'    - {n}: {{keypoints: "{{keypoints}}", speed: {speed}}}'
-                          for n, _ in FOLD_SEQUENCES[task.category])
-        tree = evaluate.tree_from_text(evaluate.FOLD_TREE.format(
-            detect=evaluate.DETECT.format(detector="template"), folds=folds), "fold")
+        tree = evaluate.tree_from_text(fold_tree_text(task.category, speed), "fold")
         t0 = time.monotonic()
         folded = evaluate.unless_interrupted(runner.run(tree, sim, NullLog(), max_ticks=200_000))
         row["fold_wall_s"] = time.monotonic() - t0

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from funnels.behaviours.cli import main
-from funnels.skills.evaluate import FoldResult, read_fold_results, summarise_fold, write_fold_results
+from funnels.skills.evaluate import FoldResult, read_fold_results, summarise_fold, tree_from_text, write_fold_results
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -141,6 +141,21 @@ def test_the_fold_tables_summary_counts_whose_keypoints_the_folds_used(tmp_path:
     spec.loader.exec_module(bench)
     assert bench.detectors_used(back) == "learned 2 (1 ok), template 1 (1 ok)"
     assert bench.detectors_used(read_fold_results(write_fold_results(rows[3:], tmp_path))) == ""
+
+
+def test_the_fold_speed_bench_builds_the_trees_the_fold_table_runs() -> None:
+    """bench/fold_speed.py's funnel and fold trees load (a change to the evaluation trees'
+    fields once broke it at its first job) and hold the nodes of the fold table's funnel row."""
+    spec = importlib.util.spec_from_file_location("fold_speed", REPO / "bench" / "fold_speed.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    funnel = tree_from_text(bench.funnel_tree_text("tasks.npz", 3), "funnel")
+    fold = tree_from_text(bench.fold_tree_text("shirt", 0.25), "fold")
+    names = lambda tree: [type(n).__name__ for n in tree.root.iterate()]  # noqa: E731
+    assert {"CanonicalizeAlign", "DetectKeypoints"} <= set(names(funnel))
+    assert names(fold).count("FoldSleeves") == 1 and names(fold).count("FoldHalf") == 1
+    speeds = [n.params.speed for n in fold.root.iterate() if type(n).__name__ in ("FoldSleeves", "FoldHalf")]
+    assert speeds == [0.25, 0.25]
 
 
 def test_a_summary_piped_into_a_reader_that_leaves_ends_without_a_traceback(tmp_path: Path) -> None:
