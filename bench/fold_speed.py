@@ -105,7 +105,7 @@ def fold_state(tasks: str, index: int, variant: str, *, variants: dict[str, tupl
     row = {"index": index, "variant": variant, "speed": speed, "iou": float(state["iou"]), "success": False,
            "r_unf": math.nan,
            "success_base": False, "r_unf_base": math.nan, "fold_error": "", "fold_sim_s": 0.0,
-           "physics_steps": 0, "recovered": 0, "fold_wall_s": 0.0}
+           "physics_steps": 0, "recovered": 0, "fold_wall_s": 0.0, "place_error": math.nan}
     sim = make_backend("sim", settings)
     try:
         task = load_tasks(tasks)[index]
@@ -125,6 +125,8 @@ def fold_state(tasks: str, index: int, variant: str, *, variants: dict[str, tupl
         row["fold_sim_s"] = sum(i["plan_time"] + i["settle_time"] for i in infos)
         row["physics_steps"] = sum(i["physics_steps"] for i in infos)
         row["recovered"] = sum(len(i["recovered"]) for i in infos)
+        # The last fold: farthest its let-go cloth came to rest from the release (m), as the fold table's.
+        row["place_error"] = max((infos[-1].get("place_error") or {}).values(), default=math.nan) if infos else math.nan
         if folded.status != "SUCCESS":
             row["fold_error"] = folded.reason or folded.status
         measure = evaluate.MEASURE_TREE.format(target=json.dumps(TARGET), category=task.category)
@@ -238,11 +240,18 @@ def _fold_job(tasks: str, index: int, variant: str, *, folds: str, **kwargs) -> 
     return fold_state(tasks, index, variant, out=str(Path(folds) / f"{index:03d}_{name}.json"), **kwargs)
 
 
+def place_cm(rows: list[dict]) -> float:
+    """Median over the folds that ended of how far the last fold's let-go cloth came to rest
+    from its release (cm)."""
+    known = [r["place_error"] for r in rows if not math.isnan(r.get("place_error", math.nan))]
+    return 100 * float(np.median(known)) if known else math.nan
+
+
 def table(rows: list[dict], variants: list[str], *, n: int, funnelled: int) -> str:
     width = max(9, *(len(v) for v in variants))
     lines = [f"{n} test shirts, {funnelled} funnelled (the rest fail with any variant); folds of the kept states:",
              f"{'variant':>{width}} {'folds':>5} {'success':>8} {'vs base ref':>11} {'R_unf':>6} {'R_unf base':>10} "
-             f"{'refused/failed':>14} {'recovered':>9} {'fold sim s':>10} {'fold wall s':>11}"]
+             f"{'refused/failed':>14} {'recovered':>9} {'place cm':>8} {'fold sim s':>10} {'fold wall s':>11}"]
     stats = {}
     for v in variants:
         rs = [r for r in rows if r.get("variant", f"{r['speed']:g}") == v]
@@ -253,7 +262,8 @@ def table(rows: list[dict], variants: list[str], *, n: int, funnelled: int) -> s
         stats[v] = (sum(r["success"] for r in rs), sum(r["success_base"] for r in rs), k, mean("fold_wall_s"))
         lines.append(f"{v:>{width}} {k:5d} {stats[v][0]:>4d}/{k:<3d} {stats[v][1]:>7d}/{k:<3d} {mean('r_unf'):6.3f} "
                      f"{mean('r_unf_base'):10.3f} {sum(bool(r['fold_error']) for r in rs):14d} "
-                     f"{sum(r['recovered'] for r in rs):9d} {mean('fold_sim_s'):10.2f} {mean('fold_wall_s'):11.1f}")
+                     f"{sum(r['recovered'] for r in rs):9d} {place_cm(rs):8.1f} {mean('fold_sim_s'):10.2f} "
+                     f"{mean('fold_wall_s'):11.1f}")
     base = variants[0]
     if len(stats) > 1 and base in stats:
         parts = [f"{v} {s[0]}/{s[2]} ({s[1]}/{s[2]} vs the base reference), wall x{s[3] / stats[base][3]:.2f}"
