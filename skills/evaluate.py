@@ -388,6 +388,7 @@ def detect_step(spec: str, indent: int) -> str:
     children = "\n".join(f"{pad}      {detect(name)}" for name in names)
     return f"{pad}- selector:\n{pad}    name: keypoints\n{pad}    children:\n{children}"
 
+
 MEASURE_TREE = """
 name: eval_measure
 blackboard: {{target: {target}}}
