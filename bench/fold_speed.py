@@ -45,18 +45,13 @@ TARGET = {"x": 0.0, "y": 0.0, "theta": 0.0}
 def funnel_tree_text(tasks: str, index: int) -> str:
     """The funnel of fold_shirt.yaml (expert, up to 3 x 10 steps until IoU 0.75, template
     keypoints) on task ``index``, as the fold table's funnel row runs it."""
-    return evaluate.FUNNEL_KEYPOINTS_TREE.format(target=json.dumps(TARGET), tasks=tasks, index=index,
-                                                 until=json.dumps({"iou": 0.75}), steps=10,
-                                                 policy=json.dumps("expert"),
-                                                 detect=evaluate.detect_step("template", 12), attempts=3)
+    return evaluate.funnel_keypoints_text(tasks, index, target=TARGET, until=json.dumps({"iou": 0.75}), steps=10,
+                                          policy="expert", detector="template", attempts=3)
 
 
 def fold_tree_text(category: str, speed: float) -> str:
     """Template keypoints, then the category's folds at ``speed``."""
-    from funnels.skills.fold import FOLD_SEQUENCES
-
-    folds = "\n".join(f'    - {n}: {{keypoints: "{{keypoints}}", speed: {speed}}}' for n, _ in FOLD_SEQUENCES[category])
-    return evaluate.FOLD_TREE.format(detect=evaluate.detect_step("template", 4), folds=folds)
+    return evaluate.fold_tree_text(category, evaluate.detect_step("template", 4), speed)
 
 
 def funnel_state(tasks: str, index: int, *, out: str) -> int:

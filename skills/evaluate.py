@@ -389,6 +389,26 @@ def detect_step(spec: str, indent: int) -> str:
     return f"{pad}- selector:\n{pad}    name: keypoints\n{pad}    children:\n{children}"
 
 
+
+def funnel_keypoints_text(tasks: str, index: int, *, target: dict[str, float], until: str, steps: int,
+                          policy: Any, detector: str, attempts: int) -> str:
+    """The funnel row's tree (what trees/subtrees/funnel_keypoints.yaml runs): up to
+    ``attempts`` funnels of task ``index``, each after the first from a fresh fling, until
+    ``detector`` (one, or a chain) finds the keypoints. ``until``: its YAML mapping."""
+    return FUNNEL_KEYPOINTS_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until, steps=steps,
+                                        policy=json.dumps(policy), detect=detect_step(detector, 12),
+                                        attempts=attempts)
+
+
+def fold_tree_text(category: str, detect: str, speed: float | None = None) -> str:
+    """``detect`` (a :func:`detect_step`, or "" when the keypoints are given), then the
+    category's folds, at ``speed`` when given (else the fold skills' own)."""
+    from funnels.skills.fold import FOLD_SEQUENCES
+
+    speed_field = "" if speed is None else f", speed: {speed}"
+    folds = "\n".join(f'    - {name}: {{keypoints: "{{keypoints}}"{speed_field}}}' for name, _ in FOLD_SEQUENCES[category])
+    return FOLD_TREE.format(detect=detect, folds=folds)
+
 MEASURE_TREE = """
 name: eval_measure
 blackboard: {{target: {target}}}
@@ -455,22 +475,19 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
     if start not in FOLD_STARTS:
         raise ValueError(f"unknown fold start {start!r} (known: {', '.join(FOLD_STARTS)})")
     target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
-    folds = "\n".join(f'    - {name}: {{keypoints: "{{keypoints}}"}}' for name, _ in FOLD_SEQUENCES[category])
     until = json.dumps({"iou": stop_iou}) if stop_iou is not None else "{iou: null}"
     if start == "coverage":  # FlingBot's row: its own target-blind policy and stopping rule
         policy, until = "coverage_fling", json.dumps({"iou": None, "coverage": COVERAGE_UNTIL})
     funnel_row = start == "funnel"
     texts = {
         "reset": RESET_TREE.format(tasks=tasks, index=index),
-        "unfold": FUNNEL_KEYPOINTS_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until,
-                                               steps=steps, policy=json.dumps(policy),
-                                               detect=detect_step(detector, 12),
-                                               attempts=funnel_attempts) if funnel_row else
+        "unfold": funnel_keypoints_text(tasks, index, target=target, until=until, steps=steps, policy=policy,
+                                        detector=detector, attempts=funnel_attempts) if funnel_row else
         FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, steps=fling_steps,
                            until=until, policy=json.dumps(policy), primitives="fling"),
         "measure": MEASURE_TREE.format(target=json.dumps(target), category=category),
     }
-    fold_text = FOLD_TREE.format(detect="" if funnel_row else detect_step(detector, 4), folds=folds)
+    fold_text = fold_tree_text(category, "" if funnel_row else detect_step(detector, 4))
     pose = Target.model_validate(target).pose()
     t0 = time.monotonic()
     result = FoldResult(index, start)
