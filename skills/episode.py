@@ -18,12 +18,12 @@ from py_trees.common import Status
 from pydantic import BaseModel, ConfigDict, Field
 
 from funnels.behaviours.behaviour import FunnelsBehaviour, SkillError
-from funnels.behaviours.registry import Input, Output, register
+from funnels.behaviours.registry import REGISTRY, Input, Output, register
 from funnels.perception.goal import canonical_from_goal
 from funnels.perception.reward import canonical_scale, mirrored_goal, rewards
 from funnels.robots.base import Pose2D
 from funnels.skills.canonicalize import Target
-from funnels.skills.fold import FOLD_SEQUENCES, FOLD_SPEED
+from funnels.skills.fold import FOLD_SEQUENCES, FOLD_SPEED, places_on_cloth
 
 FOLD_SUCCESS_THRESHOLD = 0.15
 """R_unf (normalised by sqrt(h*w)) under which a fold counts as a success. Chosen from
@@ -55,13 +55,19 @@ def reference_fold(backend: Any, target: Pose2D, garment: str = "shirt", lift: f
     pybullet blows up on some four-layer folds (docs/sim.md); a blow-up says nothing about
     the fold, so the reference is redone with another lift.
     """
-    plans = [plan for _, plan in FOLD_SEQUENCES[garment]]
+    # Each fold as its tree node does at its defaults (the picks are on the truth's cloth).
+    folds = [(skill.plan_from, REGISTRY.get(name).params.model_fields["place_on_cloth"].default)
+             for name, skill in FOLD_SEQUENCES[garment]]
     errors = []
     # One cache key for the requested lift, retries included: the next call for the same
     # fold must find the reference this one settled on.
     for attempt in (lift, lift * 1.4, lift * 0.75):
         def step(o: Any, i: int, attempt: float = attempt) -> Any:
-            return replace(plans[i](o.truth["keypoints"], attempt), speed=speed) if i < len(plans) else None
+            if i >= len(folds):
+                return None
+            plan, on_cloth = folds[i]
+            action = replace(plan(o.truth["keypoints"], attempt), speed=speed)
+            return places_on_cloth(action, o) if on_cloth else action
 
         try:
             return backend.reference_configuration(target, step, key=reference_key(garment, lift, speed))

@@ -13,7 +13,8 @@ implausible (left and right swapped or crossing, degenerate widths), instead of 
 Keypoints are detected once, on the flat garment; a fold moves the cloth under the next
 fold's picks (the sleeve fold drags the shoulders in). So each skill looks again just
 before it acts and moves every pick onto the cloth it sees now (``grasp_on_cloth``), as a
-gripper descending on the table would need.
+gripper descending on the table would need, and lays each place on top of the cloth it
+sees under it (``places_on_cloth``).
 """
 
 from __future__ import annotations
@@ -50,6 +51,10 @@ class FoldParams(BaseModel):
                              "(false: act on the keypoints as detected)")
     inset: float = Field(0.01, ge=0, le=0.05, description="picks land at least this far inside the cloth's outline (m)")
     max_shift: float = Field(0.12, gt=0, le=0.3, description="the farthest a pick is moved onto the cloth seen now (m)")
+    # At table height, the half fold pushed the shoulders 3-5 cm into the stack the sleeve
+    # fold left (1.6-5.4 cm high in the sim), and they sprang 4-7 cm back after the release.
+    place_on_cloth: bool = Field(True, description="with look_again: lay each place on the top of the cloth seen "
+                                 "under it (false: at table height)")
 
 
 def points_of(keypoints: dict[str, Any], names: tuple[str, ...], who: str) -> dict[str, np.ndarray]:
@@ -192,6 +197,29 @@ def grasp_on_cloth(action: DualPickPlace, obs: Observation, *, inset: float, max
                    right=(on_cloth("right", action.right[0]), action.right[1]))
 
 
+def places_on_cloth(action: DualPickPlace, obs: Observation, radius: float = 0.01) -> DualPickPlace:
+    """``action`` with each place raised to the top of the cloth under it now (the highest
+    point of the depth image within ``radius``; the table where there is none). A place at
+    table height pushed the carried layer 3-5 cm into the folded stack beneath it, which
+    threw it back 4-7 cm and up after the release (fold table, second set, task 39)."""
+    px = max(1, int(round(radius / obs.camera.metres_per_pixel())))
+    h, w = obs.depth.shape[:2]
+
+    def on_top(place: tuple[float, float, float]) -> tuple[float, float, float]:
+        col, row = np.round(obs.camera.table_to_pixel(np.array([place]))[0]).astype(int)
+        rows, cols = np.mgrid[max(0, row - px):min(h, row + px + 1), max(0, col - px):min(w, col + px + 1)]
+        near = (rows - row) ** 2 + (cols - col) ** 2 <= px * px
+        d = obs.depth[rows, cols]
+        near &= np.isfinite(d) & (d > 0)  # a depth camera's holes read 0 (a point at the camera)
+        if not near.any():  # off the image or no depth there: nothing seen to lay it on
+            return place
+        heights = obs.camera.pixel_to_table(np.stack([cols[near], rows[near]], axis=1), obs.depth)[:, 2]
+        return (place[0], place[1], max(place[2], float(heights.max())))
+
+    return replace(action, left=(action.left[0], on_top(action.left[1])),
+                   right=(action.right[0], on_top(action.right[1])))
+
+
 class FoldSkill(ActionSkill):
     """A fold: plans from the keypoints, then puts each pick on the cloth seen now."""
 
@@ -203,15 +231,9 @@ class FoldSkill(ActionSkill):
         action = replace(self.plan_from(self.read("keypoints"), p.lift), speed=p.speed)
         if not p.look_again:
             return action
-        return grasp_on_cloth(action, self.backend.observe(), inset=p.inset, max_shift=p.max_shift, who=self.name)
-
-
-# The fold sequences per garment: the tree nodes in order (what `funnels eval fold` runs)
-# and their planners (what the reference fold replays on the canonical garment).
-FOLD_SEQUENCES = {
-    "shirt": (("fold_sleeves", plan_fold_sleeves), ("fold_half", plan_fold_half)),
-    "pants": (("fold_pants", plan_fold_pants),),
-}
+        obs = self.backend.observe()
+        action = grasp_on_cloth(action, obs, inset=p.inset, max_shift=p.max_shift, who=self.name)
+        return places_on_cloth(action, obs) if p.place_on_cloth else action
 
 
 @register("fold_sleeves", params=FoldParams)
@@ -233,3 +255,12 @@ class FoldPants(FoldSkill):
     """Fold pants in half lengthwise: the left waist corner and leg end onto the right ones."""
 
     plan_from = staticmethod(plan_fold_pants)
+
+
+# The fold sequences per garment: the tree nodes in order (what `funnels eval fold` runs)
+# and their skills (whose planners and defaults the reference fold replays on the
+# canonical garment).
+FOLD_SEQUENCES: dict[str, tuple[tuple[str, type[FoldSkill]], ...]] = {
+    "shirt": (("fold_sleeves", FoldSleeves), ("fold_half", FoldHalf)),
+    "pants": (("fold_pants", FoldPants),),
+}

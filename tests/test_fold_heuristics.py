@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -146,6 +147,28 @@ def test_picks_move_onto_the_cloth_seen_now_or_are_refused() -> None:
     assert moved.left[1] == action.left[1] and moved.right[1] == action.right[1]  # places unchanged
     with pytest.raises(SkillError, match=r"left pick .* 6 cm from the cloth now"):
         grasp_on_cloth(action, obs, inset=0.01, max_shift=0.04, who="fold_half")
+
+
+def test_places_are_laid_on_top_of_the_cloth_seen_under_them() -> None:
+    """A place on cloth ends at the cloth's top (the carried layer is not pushed into the
+    stack beneath); one on bare table stays at table height; picks are left alone."""
+    from funnels.skills.fold import places_on_cloth
+
+    obs = _observation_with_cloth((-0.2, -0.3, 0.2, 0.1), height=0.05)
+    action = DualPickPlace(left=((-0.1, 0.3, 0.01), (-0.1, -0.2, 0.0)), right=((0.1, 0.3, 0.01), (0.3, -0.2, 0.0)),
+                           lift=0.1)
+    laid = places_on_cloth(action, obs)
+    assert laid.left[1] == pytest.approx((-0.1, -0.2, 0.05), abs=1e-3)  # on the 5 cm stack
+    assert laid.right[1] == pytest.approx((0.3, -0.2, 0.0), abs=1e-3)  # 10 cm off the cloth: table
+    assert laid.left[0] == action.left[0] and laid.right[0] == action.right[0]
+    # 5 mm beyond the cloth's edge still lands on it (the release clears the cloth within 1 cm)
+    edge = places_on_cloth(DualPickPlace(left=((0, 0.3, 0), (-0.205, -0.2, 0.0)), right=((0.1, 0.3, 0), (0.1, -0.2, 0)),
+                                         lift=0.1), obs)
+    assert edge.left[1][2] == pytest.approx(0.05, abs=1e-3)
+    # Depth holes (a depth camera's invalid pixels read 0) are not taken for cloth at the camera
+    for hole in (0.0, np.nan):  # no depth anywhere on the cloth
+        blind = places_on_cloth(action, replace(obs, depth=np.where(obs.depth < 2.0, hole, obs.depth)))
+        assert blind.left[1] == pytest.approx(action.left[1])
 
 
 def test_a_folds_speed_sets_its_held_phases_only(tmp_path: Path) -> None:

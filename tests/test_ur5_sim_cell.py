@@ -90,7 +90,11 @@ def test_fold_shirt_tree_runs_through_the_ur5_backend_on_simulated_arms(tmp_path
     """Every node of trees/fold_shirt.yaml runs through the UR5 backend (a canonical start,
     so the funnel converges at once and the test stays short). In a fresh process:
     pybullet's results depend on what ran before in one, and this fold, which holds
-    alone, blew up after the other tests of its worker once their pick&places changed."""
+    alone, blew up after the other tests of its worker once their pick&places changed.
+    On the default 480-vertex mesh: on a 240-vertex one this run's four-layer half fold
+    blew up or dropped vertices through the table on 1 of 4 canonical shirts (seeds 1-4)
+    before the folds laid their places on the cloth and on 2 of 4 after; at 480, on none
+    of seeds 1-3 (session 31)."""
     import subprocess
     import sys
 
@@ -101,7 +105,7 @@ def test_fold_shirt_tree_runs_through_the_ur5_backend_on_simulated_arms(tmp_path
 
 
 def fold_shirt_through_the_cell(tmp_path: Path) -> None:
-    sim = SimBackend(kind="canonical", seed=1, vertex_budget=240)
+    sim = SimBackend(kind="canonical", seed=1)
     cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
     py_trees.blackboard.Blackboard.storage.pop("/fold", None)  # no result left by another test
     try:
