@@ -389,7 +389,6 @@ def detect_step(spec: str, indent: int) -> str:
     return f"{pad}- selector:\n{pad}    name: keypoints\n{pad}    children:\n{children}"
 
 
-
 def funnel_keypoints_text(tasks: str, index: int, *, target: dict[str, float], until: str, steps: int,
                           policy: Any, detector: str, attempts: int) -> str:
     """The funnel row's tree (what trees/subtrees/funnel_keypoints.yaml runs): up to
@@ -408,6 +407,7 @@ def fold_tree_text(category: str, detect: str, speed: float | None = None) -> st
     speed_field = "" if speed is None else f", speed: {speed}"
     folds = "\n".join(f'    - {name}: {{keypoints: "{{keypoints}}"{speed_field}}}' for name, _ in FOLD_SEQUENCES[category])
     return FOLD_TREE.format(detect=detect, folds=folds)
+
 
 MEASURE_TREE = """
 name: eval_measure
