@@ -114,7 +114,7 @@ def _parser() -> argparse.ArgumentParser:
     e = esub.add_parser("funnel", help="canonicalize-align: the paper's R_unf, R_A, R_C, IoU, coverage")
     e.add_argument("--category", default="shirt")
     e.add_argument("--tasks", type=Path, required=True, help="task file from `funnels tasks generate`")
-    e.add_argument("--policy", default="expert", help="expert, or value_maps:CHECKPOINT")
+    e.add_argument("--policy", default="expert", type=policy_arg, help="expert, or value_maps:CHECKPOINT")
     e.add_argument("--primitives", default="both", choices=["both", "fling", "pick_place"])
     e.add_argument("--steps", type=int, default=10, help="actions per episode (paper: 10)")
     which = e.add_mutually_exclusive_group()
@@ -137,7 +137,8 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--starts", default="crumpled,coverage,fling,funnel",
                    help="comma-separated rows: crumpled (no unfolding), coverage (flings for coverage only, blind to "
                         "the target), fling (the policy's flings only), funnel (full)")
-    f.add_argument("--policy", default="expert", help="unfolding policy: expert, or value_maps:CHECKPOINT")
+    f.add_argument("--policy", default="expert", type=policy_arg,
+                   help="unfolding policy: expert, or value_maps:CHECKPOINT")
     f.add_argument("--steps", type=int, default=10, help="funnel actions at most (paper: 10)")
     f.add_argument("--fling-steps", type=int, default=3, help="flings at most for the fling row")
     f.add_argument("--funnel-attempts", type=int, default=3,
@@ -346,6 +347,23 @@ def detector_list(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def policy_arg(text: str) -> str:
+    """``--policy expert|value_maps:CHECKPOINT``, checked before any work starts (an argparse
+    type: a typo is one line now, not a broken row after the task's reference fold)."""
+    from funnels.skills.policies import policy_names
+
+    name, colon, arg = text.partition(":")
+    known = policy_names()
+    if name not in known:
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(known)} (value_maps:CHECKPOINT for a "
+                                         f"trained policy), got {text!r}")
+    if name == "value_maps" and arg and not Path(arg).is_file():
+        raise argparse.ArgumentTypeError(f"{text!r}: checkpoint {arg} not found")
+    if name != "value_maps" and colon:
+        raise argparse.ArgumentTypeError(f"{text!r}: policy '{name}' takes no checkpoint")
+    return text
+
+
 def policy_spec(text: str) -> Any:
     """``expert`` or ``value_maps:CHECKPOINT`` as the tree's policy spec."""
     name, _, arg = text.partition(":")
@@ -384,16 +402,23 @@ def cmd_eval_funnel(args: argparse.Namespace) -> int:
     return EXIT_FAILURE if len(failed) == len(results) else EXIT_SUCCESS
 
 
+def fold_starts(text: str) -> list[str]:
+    """``--starts crumpled,funnel``: the fold table's rows, checked."""
+    from funnels.skills.evaluate import FOLD_STARTS
+
+    starts = [s.strip() for s in text.split(",") if s.strip()]
+    if not starts or any(s not in FOLD_STARTS for s in starts):
+        raise BadInput(f"--starts: expected some of {', '.join(FOLD_STARTS)}, got {text!r}")
+    return starts
+
+
 def cmd_eval_fold(args: argparse.Namespace) -> int:
     from funnels.robots.sim.tasks import load_tasks
     from funnels.skills import evaluate
 
     if not args.tasks.is_file():
         raise BadInput(f"{args.tasks}: task file not found (make one with `funnels tasks generate`)")
-    starts = [s.strip() for s in args.starts.split(",") if s.strip()]
-    unknown = [s for s in starts if s not in evaluate.FOLD_STARTS]
-    if unknown or not starts:
-        raise BadInput(f"--starts: expected some of {', '.join(evaluate.FOLD_STARTS)}, got {args.starts!r}")
+    starts = fold_starts(args.starts)
     try:
         count = len(load_tasks(args.tasks))
     except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same one-line answer

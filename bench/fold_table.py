@@ -25,7 +25,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from funnels.behaviours.cli import detector_list, stdout_closed
+from funnels.behaviours.cli import BadInput, detector_list, fold_starts, policy_arg, stdout_closed, task_list
 from funnels.robots.sim.primitives import STRETCH_FAULT_PATTERN
 from funnels.skills import evaluate
 from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD
@@ -118,12 +118,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=50, help="tasks (the first N of a 50-task file; more: a bigger file)")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--policy", default="expert")
+    parser.add_argument("--policy", default="expert", type=policy_arg)
     parser.add_argument("--detector", default="template", type=detector_list,
                         help="keypoint detector (truth: the sim's, to tell keypoint error from the fold's own), "
                              "or a comma-separated chain tried in order (learned,template)")
     parser.add_argument("--starts", default=",".join(evaluate.FOLD_STARTS))
-    parser.add_argument("--only", help="comma-separated task indices to run instead of the first N (e.g. 5,7,9)")
+    parser.add_argument("--only", type=task_list, help="comma-separated task indices to run instead of the first N (e.g. 5,7,9)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tasks-dir", type=Path, default=Path("runs/bench_tasks"))
     parser.add_argument("--out", type=Path, default=Path("runs/fold_table"))
@@ -159,22 +159,22 @@ def main() -> None:
             print(f"folds planned from the keypoints of: {used}")
         print(f"fold success (R_unf <= {args.threshold}) on {tasks} tasks: {cells}")
         return
-    args.tasks_dir.mkdir(parents=True, exist_ok=True)
-
-    start = time.monotonic()
-    tasks = task_file(args.tasks_dir, "shirt", max(args.n, 50), args.seed)
     from funnels.behaviours.cli import load_backend_config, policy_spec
     from funnels.behaviours.errors import TreeError
 
-    only = [int(i) for i in args.only.split(",")] if args.only else None
-    try:
+    only = args.only
+    try:  # before the tasks are made, which can take minutes
+        starts = fold_starts(args.starts)
         config = load_backend_config(args.config, "sim")  # names and values, at their lines
-    except TreeError as exc:
+    except (BadInput, TreeError) as exc:
         raise SystemExit(f"fold_table: {exc}") from None
+    args.tasks_dir.mkdir(parents=True, exist_ok=True)
+    start = time.monotonic()
+    tasks = task_file(args.tasks_dir, "shirt", max(args.n, 50), args.seed)
     given = {"backend": config} if config else {}  # only when given: older runs still resume
     try:
         results = evaluate.evaluate_fold(tasks, n=args.n, indices=only, workers=args.workers,
-                                         starts=args.starts.split(","), policy=policy_spec(args.policy),
+                                         starts=starts, policy=policy_spec(args.policy),
                                          detector=args.detector, out=args.out, resume=True, **given,
                                          images=str((args.out / "images").resolve()),
                                          references=str((args.out / "references").resolve()))

@@ -31,7 +31,7 @@ import sys
 import time
 from pathlib import Path
 
-from funnels.behaviours.cli import policy_spec
+from funnels.behaviours.cli import policy_arg, policy_spec
 from funnels.skills import evaluate
 
 PRIMITIVES = ("both", "fling", "pick_place")
@@ -80,7 +80,7 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=20, help="tasks per row")
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--policy", default="expert")
+    parser.add_argument("--policy", default="expert", type=policy_arg)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tasks-dir", type=Path, default=Path("runs/bench_tasks"))
     parser.add_argument("--categories", default="shirt,pants,skirt,dress,jumpsuit")

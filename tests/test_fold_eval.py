@@ -314,6 +314,35 @@ def test_unknown_start_is_one_line_naming_the_choices(tmp_path: Path, capsys) ->
     assert "--starts" in err and "crumpled, coverage, fling, funnel" in err and "flop" in err and len(err.splitlines()) == 1
 
 
+def test_a_bad_policy_is_refused_before_any_work(tmp_path: Path, capsys) -> None:
+    """A misspelt --policy used to run the task's reference fold (a minute) and then report a
+    broken row; now it is argparse's one line, naming the known policies."""
+    tasks = tmp_path / "t.npz"
+    tasks.write_bytes(b"")
+    for command in ("fold", "funnel"):
+        for bad, said in (("experts", "coverage_fling, expert, value_maps"),
+                          (f"value_maps:{tmp_path / 'none.pt'}", "none.pt not found"),
+                          ("expert:x.pt", "takes no checkpoint")):
+            with pytest.raises(SystemExit) as exited:
+                main(["eval", command, "--tasks", str(tasks), "--policy", bad])
+            assert exited.value.code == 2
+            err = capsys.readouterr().err.strip().splitlines()[-1]
+            assert "--policy" in err and said in err, err
+
+
+def test_fold_table_bench_refuses_bad_rows_and_tasks_before_making_tasks(tmp_path: Path) -> None:
+    """bench/fold_table.py checks --starts, --only and --policy as `funnels eval fold` does,
+    before it generates the task file (minutes): one line each, no traceback."""
+    made = tmp_path / "tasks"
+    for args, said in ((["--starts", "funnel,flop"], "--starts: expected some of crumpled"),
+                       (["--only", "5,a"], "--only: expected comma-separated task indices"),
+                       (["--policy", "experts"], "--policy: expected one of")):
+        run = subprocess.run([sys.executable, str(REPO / "bench" / "fold_table.py"), *args, "--tasks-dir", str(made),
+                              "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+        assert run.returncode != 0 and said in run.stderr and "Traceback" not in run.stderr, run.stderr
+    assert not made.exists()
+
+
 def test_until_iou_reaches_the_episodes_and_a_bad_one_is_one_line(tmp_path: Path, capsys, monkeypatch) -> None:
     from funnels.robots.sim.tasks import make_task, save_tasks
     from funnels.skills import evaluate
