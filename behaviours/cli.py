@@ -314,8 +314,12 @@ def cmd_schema(args: argparse.Namespace) -> int:
 def cmd_tasks_generate(args: argparse.Namespace) -> int:
     from funnels.robots.sim.tasks import generate_tasks, save_tasks
 
+    from funnels.robots.sim.garments import CATEGORIES
+
     if args.n < 1:
         raise BadInput(f"--n {args.n}: expected at least 1 task")
+    if args.category not in CATEGORIES:
+        raise BadInput(f"--category {args.category!r}: expected one of {', '.join(CATEGORIES)}")
     print(f"generating {args.n} {args.kind} {args.category} tasks ({args.split} split)...", file=sys.stderr)
     try:
         tasks = generate_tasks(args.category, args.kind, args.split, args.n, seed=args.seed, progress=True)

@@ -107,3 +107,21 @@ def test_turning_a_garment_over_relabels_its_own_mesh(category: str) -> None:
         assert {tuple(sorted(f)) for f in g.triangles} == {tuple(sorted(f)) for f in t[g.triangles]}
         layer = g.vertex_layer
         assert ((layer == SEAM) == (layer[t] == SEAM)).all() and ((layer == FRONT) == (layer[t] == BACK)).all()
+
+
+def test_tasks_generate_writes_a_task_file_and_refuses_a_bad_category(tmp_path, capsys) -> None:
+    """`funnels tasks generate`: the file holds the asked-for tasks; a misspelt category is
+    one line naming the categories, before anything is generated."""
+    from funnels.behaviours.cli import main
+    from funnels.robots.sim.tasks import load_tasks
+
+    out = tmp_path / "pants.npz"
+    assert main(["tasks", "generate", "--category", "pants", "--kind", "easy", "--n", "1", "--seed", "3",
+                 "--out", str(out)]) == 0
+    [task] = load_tasks(out)
+    assert (task.category, task.kind) == ("pants", "easy")
+    capsys.readouterr()
+    assert main(["tasks", "generate", "--category", "pant", "--out", str(tmp_path / "x.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["funnels: --category 'pant': expected one of " + ", ".join(CATEGORIES)]
+    assert not (tmp_path / "x.npz").exists()
