@@ -121,7 +121,7 @@ def fold_state(tasks: str, index: int, variant: str, *, variants: dict[str, tupl
         row["physics_steps"] = sum(i["physics_steps"] for i in infos)
         row["recovered"] = sum(len(i["recovered"]) for i in infos)
         # The last fold: farthest its let-go cloth came to rest from the release (m), as the fold table's.
-        row["place_error"] = max((infos[-1].get("place_error") or {}).values(), default=math.nan) if infos else math.nan
+        row["place_error"] = evaluate.worst_place_error(infos[-1] if infos else None)
         if folded.status != "SUCCESS":
             row["fold_error"] = folded.reason or folded.status
         measure = evaluate.MEASURE_TREE.format(target=json.dumps(TARGET), category=task.category)

@@ -522,8 +522,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
             if folded.status != "SUCCESS":
                 result.fold_error = folded.reason
             else:  # the last motion was the last fold's
-                placed = (getattr(sim, "last_motion_info", None) or {}).get("place_error") or {}
-                result.place_error = max(placed.values(), default=math.nan)
+                result.place_error = worst_place_error(getattr(sim, "last_motion_info", None))
         measured = unless_interrupted(runner.run(trees["measure"], sim, NullLog(), max_ticks=1000))
         if measured.status != "SUCCESS":
             raise RuntimeError(measured.reason)
@@ -648,6 +647,12 @@ def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = F
     if bar is not None:
         bar.close()
     return sorted((r for r in results if (r.index, r.start) in wanted), key=_fold_order)
+
+
+def worst_place_error(motion_info: dict[str, Any] | None) -> float:
+    """A fold motion's farthest let-go cloth from its release point, at rest (m; NaN: none)."""
+    placed = (motion_info or {}).get("place_error") or {}
+    return max(placed.values(), default=math.nan)
 
 
 def _fold_order(r: FoldResult) -> tuple[int, int]:
