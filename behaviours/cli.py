@@ -218,6 +218,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         pass
     if "seed" not in config and _accepts(args.backend, "seed"):
         config["seed"] = args.seed
+    world = getattr(_factory(args.backend), "world_settings", None)
+    if world is not None and "sim" not in config:  # a simulated cell: its world as that backend's
+        config["sim"] = {"seed": args.seed, **built.backend.get(world, {})}
     if args.dry_run:
         if not _accepts(args.backend, "dry_run"):
             raise BadInput(f"--dry-run: backend '{args.backend}' has no dry run")

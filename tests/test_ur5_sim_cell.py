@@ -159,3 +159,26 @@ def test_ur5_sim_backend_is_registered_and_refuses_real_drivers(tmp_path: Path) 
     write_sim_calibration(cfg)
     with pytest.raises(ValueError, match="driver.type: sim"):
         make_backend("ur5-sim", {"config": cfg, "sim": {"image_size": 64}})
+
+
+def test_funnels_run_on_ur5_sim_gives_the_cloth_the_trees_sim_settings_and_seed(tmp_path: Path, monkeypatch) -> None:
+    """`funnels run TREE --backend ur5-sim`: the simulated cell's cloth is what the tree's
+    `backend: {sim: ...}` asks (the pants tree's pants, the ironing board) from --seed's
+    task, as on `--backend sim`; it used to be the default shirt, seed 0, whatever the tree."""
+    from funnels.behaviours.cli import main
+
+    seen: dict = {}
+    close = SimulatedCellBackend.close
+
+    def recording_close(self) -> None:
+        seen.update(category=self.sim.category, scene=self.sim.scene, seed=self.sim.seed)
+        close(self)
+
+    monkeypatch.setattr(SimulatedCellBackend, "close", recording_close)
+    config = write_config(tmp_path, driver="sim")
+    write_sim_calibration(load_config(config))
+    tree = tmp_path / "pants.yaml"
+    tree.write_text("name: pants_reset\nbackend:\n  sim: {category: pants, kind: canonical, scene: ironing}\n"
+                    "root:\n  reset_garment: {}\n")
+    assert main(["run", str(tree), "--backend", "ur5-sim", "--config", str(config), "--seed", "3", "--no-log"]) == 0
+    assert seen == {"category": "pants", "scene": "ironing", "seed": 3}

@@ -150,6 +150,9 @@ class SimulatedCellBackend(UR5Backend):
     """
 
     name = "ur5"
+    # `funnels run --backend ur5-sim` gives the cloth the tree's `backend: {sim: ...}`
+    # settings and --seed, as `--backend sim` would: the pants tree's pants, the board.
+    world_settings = "sim"
 
     def __init__(self, config: UR5Config | str | Path, config_path: str | Path | None = None, *,
                  sim: Any = None, tick_time: float = 0.1, **kwargs: Any) -> None:
