@@ -159,6 +159,11 @@ def test_ur5_sim_backend_is_registered_and_refuses_real_drivers(tmp_path: Path) 
     write_sim_calibration(cfg)
     with pytest.raises(ValueError, match="driver.type: sim"):
         make_backend("ur5-sim", {"config": cfg, "sim": {"image_size": 64}})
+    # A sim setting the cell does not honour is refused, not ignored.
+    cfg = load_config(write_config(tmp_path, driver="sim", name="robot_sim.yaml"))
+    write_sim_calibration(cfg)
+    with pytest.raises(ValueError, match="'dual_pick_place_coarse_phases' is not supported on a simulated UR5 cell"):
+        make_backend("ur5-sim", {"config": cfg, "sim": {"image_size": 64, "dual_pick_place_coarse_phases": ["lift"]}})
 
 
 def test_funnels_run_on_ur5_sim_gives_the_cloth_the_trees_sim_settings_and_seed(tmp_path: Path, monkeypatch) -> None:

@@ -146,7 +146,8 @@ class SimulatedCellBackend(UR5Backend):
         kwargs: passed to :class:`~.backend.UR5Backend` (``log``, ``plan_config``).
 
     Raises:
-        ValueError: an arm whose driver is not the simulated one.
+        ValueError: an arm whose driver is not the simulated one, or a sim setting the cell
+            does not honour (``dual_pick_place_coarse_phases``).
     """
 
     name = "ur5"
@@ -160,6 +161,12 @@ class SimulatedCellBackend(UR5Backend):
 
         self._own_sim = not isinstance(sim, SimBackend)
         self.sim = sim if isinstance(sim, SimBackend) else SimBackend(**(sim or {}))
+        if self.sim.dual_pick_place_coarse_phases:  # the cell steps every phase alike: say so, not ignore it
+            if self._own_sim:
+                self.sim.close()
+            raise ValueError("sim setting 'dual_pick_place_coarse_phases' is not supported on a simulated UR5 cell "
+                             f"(got {sorted(self.sim.dual_pick_place_coarse_phases)}): it steps every phase of a "
+                             "motion alike")
         self.tick_time = tick_time
         self._t = 0.0
         self._grips = {a: False for a in ARMS}
