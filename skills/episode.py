@@ -178,6 +178,7 @@ class MeasureFold(FunnelsBehaviour):
         success = r_unf <= p.threshold
         self.write("result", {"success": bool(success), "r_unf": r_unf, "r_ca": r_ca, "threshold": p.threshold,
                               "flipped": bool(flipped)})
+        self.log.image("camera/rgb", obs.rgb)  # the folded garment, as measured
         self.log.scalar("metrics/fold_r_unf", r_unf)
         self.log.scalar("metrics/fold_r_ca", r_ca)
         self.feedback_message = (f"fold {'succeeded' if success else 'failed'}: R_unf {r_unf:.3f} "

@@ -398,7 +398,8 @@ def test_fold_shirt_folds_an_easy_shirt_end_to_end(tmp_path: Path) -> None:
     lanes = rec.entities("/tree/nodes/")
     root = next(lane for lane in lanes if lane.endswith("_fold_shirt"))
     assert rec.ticks(root, "StateChange:state") == list(range(ticks))
-    assert rec.series("/metrics/fold_r_unf", "Scalars:scalars")  # the measured fold is in the log
+    [(measured_at, _)] = rec.series("/metrics/fold_r_unf", "Scalars:scalars")  # the measured fold is in the log
+    assert rec.ticks("/camera/rgb", "Image:buffer")[-1] == measured_at  # and its picture, the run's last
 
 
 def test_a_fold_table_stopped_half_way_goes_on_where_it_stopped(tmp_path: Path, monkeypatch) -> None:

@@ -13,7 +13,9 @@ root:
       - reset_garment: {}
       - subtree:
           file: subtrees/funnel_keypoints.yaml
-          args: {target: "{target}", metrics: "{funnel}", keypoints: "{keypoints}"}
+          # Pants funnel lower than shirts (hard pants' best-step IoU 0.691 against shirts'
+          # 0.796 in the funnel table): the shirts' 0.75 sits 0.05 under theirs, so 0.65 here.
+          args: {target: "{target}", until: {iou: 0.65}, metrics: "{funnel}", keypoints: "{keypoints}"}
       - fold_pants: {keypoints: "{keypoints}"}
       - measure_fold: {target: "{target}", garment: pants, result: "{fold}"}
       - condition: {name: fold_succeeded, expr: "fold.success"}
