@@ -232,6 +232,7 @@ class FoldSkill(ActionSkill):
         if not p.look_again:
             return action
         obs = self.backend.observe()
+        self.log.image("camera/rgb", obs.rgb)  # what this fold planned from: the last one's result
         action = grasp_on_cloth(action, obs, inset=p.inset, max_shift=p.max_shift, who=self.name)
         return places_on_cloth(action, obs) if p.place_on_cloth else action
 

@@ -399,7 +399,12 @@ def test_fold_shirt_folds_an_easy_shirt_end_to_end(tmp_path: Path) -> None:
     root = next(lane for lane in lanes if lane.endswith("_fold_shirt"))
     assert rec.ticks(root, "StateChange:state") == list(range(ticks))
     [(measured_at, _)] = rec.series("/metrics/fold_r_unf", "Scalars:scalars")  # the measured fold is in the log
-    assert rec.ticks("/camera/rgb", "Image:buffer")[-1] == measured_at  # and its picture, the run's last
+    frames = rec.ticks("/camera/rgb", "Image:buffer")
+    assert frames[-1] == measured_at  # and its picture, the run's last
+    # From the funnel's last step to the measure: its frame, the keypoints', and each fold's
+    # (what it planned from), the first fold starting in the keypoints' tick.
+    funnel_end = rec.ticks("/metrics/iou", "Scalars:scalars")[-1]
+    assert len([t for t in frames if funnel_end <= t < measured_at]) >= 4, (frames, funnel_end, measured_at)
 
 
 def test_a_fold_table_stopped_half_way_goes_on_where_it_stopped(tmp_path: Path, monkeypatch) -> None:
