@@ -439,8 +439,11 @@ def test_the_funnel_table_gives_a_learned_policy_rows_of_its_own(tmp_path: Path,
     with pytest.raises(SystemExit, match="--primitives: expected some of both, fling, pick_place, found flung"):
         table("--primitives", "flung")
     checkpoint.unlink()
-    with pytest.raises(SystemExit, match="policy checkpoint demo.pt: no such file"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exited:  # argparse's one line, before any row starts
         table("--policy", "value_maps:demo.pt", "--primitives", "both")
+    assert exited.value.code == 2
+    assert "argument --policy: 'value_maps:demo.pt': checkpoint demo.pt not found" in capsys.readouterr().err
 
 
 def test_a_task_file_written_again_is_the_same_run(tmp_path: Path) -> None:
