@@ -315,9 +315,8 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
 
 def cmd_tasks_generate(args: argparse.Namespace) -> int:
-    from funnels.robots.sim.tasks import generate_tasks, save_tasks
-
     from funnels.robots.sim.garments import CATEGORIES
+    from funnels.robots.sim.tasks import generate_tasks, save_tasks
 
     if args.n < 1:
         raise BadInput(f"--n {args.n}: expected at least 1 task")

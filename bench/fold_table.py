@@ -162,7 +162,6 @@ def main() -> None:
     from funnels.behaviours.cli import load_backend_config, policy_spec
     from funnels.behaviours.errors import TreeError
 
-    only = args.only
     try:  # before the tasks are made, which can take minutes
         starts = fold_starts(args.starts)
         config = load_backend_config(args.config, "sim")  # names and values, at their lines
@@ -173,7 +172,7 @@ def main() -> None:
     tasks = task_file(args.tasks_dir, "shirt", max(args.n, 50), args.seed)
     given = {"backend": config} if config else {}  # only when given: older runs still resume
     try:
-        results = evaluate.evaluate_fold(tasks, n=args.n, indices=only, workers=args.workers,
+        results = evaluate.evaluate_fold(tasks, n=args.n, indices=args.only, workers=args.workers,
                                          starts=starts, policy=policy_spec(args.policy),
                                          detector=args.detector, out=args.out, resume=True, **given,
                                          images=str((args.out / "images").resolve()),
@@ -185,7 +184,7 @@ def main() -> None:
     print(evaluate.format_fold_table(summary))
     print(f"per-task rows in {path}; images in {args.out / 'images'}")
     cells = ", ".join(f"{k} {100 * v['success']:.1f}%" for k, v in summary.items())
-    print(f"fold success (R_unf <= {FOLD_SUCCESS_THRESHOLD}) on {len(only) if only else args.n} hard shirts: {cells} "
+    print(f"fold success (R_unf <= {FOLD_SUCCESS_THRESHOLD}) on {len(args.only) if args.only else args.n} hard shirts: {cells} "
           f"[{time.monotonic() - start:.0f} s]")
 
 
