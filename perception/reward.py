@@ -282,6 +282,25 @@ def mirrored_goal(
     return g - 2.0 * offset[:, None] * axis
 
 
+def halves_gap(vertices: ArrayLike, mirror_index: ArrayLike, scale: float) -> float:
+    """How far the garment's left half lies from its right: the mean table-plane distance
+    of each vertex from its mirror partner, over ``scale`` (:func:`canonical_scale`).
+
+    A lengthwise fold (the pants fold: one leg laid on the other) brings it near zero;
+    a flat garment sits near half its width, and a fold that draws one half *beside* the
+    other instead of onto it stays high however compact it is, which R_unf against the
+    reference fold does not tell apart (docs/results.md, pants).
+
+    Raises:
+        ValueError: If ``mirror_index`` does not fit the vertices, or ``scale`` is not positive.
+    """
+    if not scale > 0:
+        raise ValueError(f"scale must be positive, got {scale}")
+    v = _planar(vertices, "vertices")
+    partners = mirrored_goal(v, mirror_index=mirror_index)
+    return float(np.linalg.norm(v - partners, axis=1).mean()) / scale
+
+
 # ----------------------------------------------------------------------------- fitting
 # Rows of the per-vertex term matrix. Weighted sums of the first nine give any Kabsch
 # fit, and a linear combination of all ten gives every squared residual, so a refit and

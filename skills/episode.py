@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from functools import partial
 from typing import Any, Literal
@@ -20,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from funnels.behaviours.behaviour import FunnelsBehaviour, SkillError
 from funnels.behaviours.registry import REGISTRY, Input, Output, register
 from funnels.perception.goal import canonical_from_goal
-from funnels.perception.reward import canonical_scale, mirrored_goal, rewards
+from funnels.perception.reward import canonical_scale, halves_gap, mirrored_goal, rewards
 from funnels.robots.base import Pose2D
 from funnels.skills.canonicalize import Target
 from funnels.skills.fold import FOLD_SEQUENCES, FOLD_SPEED, places_on_cloth
@@ -114,7 +115,7 @@ class MeasureFoldParams(BaseModel):
                          "cloth (as the fold skills')")
     flipped_reference: bool = Field(True, description="a fold that lies flipped over is measured against the "
                                                       "reference fold turned over (false: its mirror only)")
-    result: str = Output("{fold}", description="{success, r_unf, r_ca, threshold, flipped}")
+    result: str = Output("{fold}", description="{success, r_unf, r_ca, halves_gap, threshold, flipped}")
 
 
 @register("measure_fold", params=MeasureFoldParams)
@@ -175,12 +176,16 @@ class MeasureFold(FunnelsBehaviour):
         r_unf = min(as_is, mirrored)
         # The paper also reports success by R_CA (the fold's shape after the best rigid fit).
         r_ca = float(rewards(verts, reference, canonical=canonical, mirror_index=mirror_index).r_ca)
+        # Reported, not judged (yet): near zero when one half lies on the other (pants).
+        gap = halves_gap(verts, mirror_index, scale) if mirror_index is not None else math.nan
         success = r_unf <= p.threshold
-        self.write("result", {"success": bool(success), "r_unf": r_unf, "r_ca": r_ca, "threshold": p.threshold,
-                              "flipped": bool(flipped)})
+        self.write("result", {"success": bool(success), "r_unf": r_unf, "r_ca": r_ca, "halves_gap": gap,
+                              "threshold": p.threshold, "flipped": bool(flipped)})
         self.log.image("camera/rgb", obs.rgb)  # the folded garment, as measured
         self.log.scalar("metrics/fold_r_unf", r_unf)
         self.log.scalar("metrics/fold_r_ca", r_ca)
+        if gap == gap:  # NaN: the backend gives no mirror correspondence
+            self.log.scalar("metrics/fold_halves_gap", gap)
         self.feedback_message = (f"fold {'succeeded' if success else 'failed'}: R_unf {r_unf:.3f} "
                                  f"(threshold {p.threshold}), R_CA {r_ca:.3f}")
         return Status.SUCCESS

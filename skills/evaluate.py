@@ -427,6 +427,7 @@ class FoldResult:
     success: bool = False  # by R_unf, as measure_fold decides
     r_unf: float = math.nan
     r_ca: float = math.nan
+    halves_gap: float = math.nan  # mean distance of each vertex from its mirror partner / scale (pants: ~0 folded)
     flipped: bool = False  # the fold lay flipped over, measured against the reference turned over
     iou: float = math.nan  # of the garment when the fold began
     steps: int = 0  # unfolding actions taken
@@ -529,11 +530,14 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         fold = py_trees.blackboard.Blackboard.storage["/fold"]
         result.success = bool(fold["success"]) and not result.fold_error  # as the tree: it stops there
         result.r_unf, result.r_ca, result.flipped = fold["r_unf"], fold["r_ca"], bool(fold.get("flipped"))
+        result.halves_gap = float(fold.get("halves_gap", math.nan))
         if images:
             # The simulator's keypoints only of a view the folds started from: a funnel that
             # never converged is not a funnelled view to score a detector on.
             save_fold_images(Path(images), result, before.rgb, sim.observe().rgb, used, before.depth,
                          truth=before if used is not None else None)
+            np.save(Path(images) / f"{index:03d}_{start}_after_vertices.npy",  # to measure it again another way
+                    np.asarray(sim.observe().truth["vertices"], dtype=np.float32))
     except Exception as exc:  # one broken episode must not end the evaluation
         result.error = f"{type(exc).__name__}: {exc}"
     finally:
@@ -812,6 +816,7 @@ def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None
             "refused": float(np.mean([bool(r.fold_error) for r in rows])),
             "errors": float(sum(bool(r.error) for r in rows)),
             "place_error": _mean_of_known([r.place_error for r in rows]),
+            "halves_gap": _mean_of_known([r.halves_gap for r in measured]),
             "steps": float(np.mean([r.steps for r in rows])),
             "wall": float(np.median([r.wall for r in rows])),  # a few long episodes skew the mean
         }
@@ -824,14 +829,16 @@ def _mean_of_known(values: Sequence[float]) -> float:
 
 
 def format_fold_table(summary: dict[str, dict[str, float]]) -> str:
-    """The folding table: one row per start (place cm: the last fold's place error; steps:
-    unfolding actions on average; wall s: an episode's median wall time)."""
-    head = (f"{'start':<10}{'n':>5}{'success %':>16}{'by R_CA %':>11}{'R_unf':>8}{'R_CA':>8}{'IoU':>7}"
+    """The folding table: one row per start (gap: the mean halves gap; place cm: the last
+    fold's place error; steps: unfolding actions on average; wall s: an episode's median
+    wall time)."""
+    head = (f"{'start':<10}{'n':>5}{'success %':>16}{'by R_CA %':>11}{'R_unf':>8}{'R_CA':>8}{'gap':>7}{'IoU':>7}"
             f"{'refused %':>11}{'place cm':>10}{'steps':>7}{'wall s':>8}")
     lines = [head]
     for start, s in summary.items():
         lines.append(f"{start:<10}{int(s['n']):>5}{100 * s['success']:>9.1f} ± {100 * s['success_se']:<4.1f}"
-                     f"{100 * s['success_ca']:>11.1f}{s['r_unf']:>8.3f}{s['r_ca']:>8.3f}{s['iou']:>7.3f}"
+                     f"{100 * s['success_ca']:>11.1f}{s['r_unf']:>8.3f}{s['r_ca']:>8.3f}"
+                     f"{s.get('halves_gap', math.nan):>7.3f}{s['iou']:>7.3f}"
                      f"{100 * s['refused']:>11.1f}{100 * s.get('place_error', math.nan):>10.1f}"
                      f"{s.get('steps', math.nan):>7.1f}{s.get('wall', math.nan):>8.0f}")
     return "\n".join(lines)
@@ -856,7 +863,8 @@ def _resumed_folds(out: Path, run: dict[str, Any], wanted: set[tuple[int, str]])
 def read_fold_results(path: Path) -> list[FoldResult]:
     """The rows :func:`write_fold_results` wrote (to re-summarise under another threshold)."""
     kinds = {"index": int, "steps": int, "attempts": int, "success": lambda v: v == "True", "r_unf": float,
-             "r_ca": float, "iou": float, "wall": float, "flipped": lambda v: v == "True", "place_error": float}
+             "r_ca": float, "iou": float, "wall": float, "flipped": lambda v: v == "True", "place_error": float,
+             "halves_gap": float}
     with Path(path).open(newline="") as fh:
         return [FoldResult(**{k: kinds.get(k, str)(v) for k, v in row.items()}) for row in csv.DictReader(fh)]
 

@@ -212,6 +212,7 @@ def test_a_fold_lying_flipped_over_is_measured_against_the_reference_turned_over
 
     from funnels.behaviours import runner
     from funnels.behaviours.tick_log import NullLog
+    from funnels.perception.reward import halves_gap
     from funnels.robots.sim.backend import SimBackend
     from funnels.robots.sim.garments import FRONT, SEAM
     from funnels.robots.sim.tasks import make_task, place
@@ -245,6 +246,8 @@ def test_a_fold_lying_flipped_over_is_measured_against_the_reference_turned_over
 
         fold = measured(reference)
         assert not fold["flipped"] and fold["r_unf"] < 1e-3 and asked == ["shirt"]
+        # The halves' gap is reported beside R_unf (not judged): the fold's, as measured.
+        assert fold["halves_gap"] == pytest.approx(halves_gap(reference, g.mirror_index, scale), rel=1e-3)
         turned = reference[g.turn_index]  # the same fold, garment turned over (back layer 5 cm up)
         fold = measured(turned)
         assert fold["flipped"] and fold["r_unf"] < 1e-3  # against the reference turned over

@@ -18,6 +18,7 @@ from funnels.perception.reward import (
     best_alignment,
     canonical_scale,
     delta_rewards,
+    halves_gap,
     mirror_correspondence,
     mirrored_goal,
     rewards,
@@ -241,6 +242,25 @@ def test_select_unf_picks_by_the_unfactorised_distance() -> None:
     r = rewards(plain[MIRROR], GOAL, canonical=CANON, select="unf")
     assert r.mirrored
     assert r.r_unf == pytest.approx(rewards(plain, GOAL, canonical=CANON).r_unf, abs=1e-12)
+
+
+def test_halves_gap_is_zero_only_when_one_half_lies_on_the_other() -> None:
+    """The lengthwise fold's measure: the left half laid onto the right closes the gap; the
+    same half laid beside the right one (as compact a shape) keeps it as wide as flat."""
+    scale = canonical_scale(CANON)
+    flat = halves_gap(place(CANON, GOAL_POSE), MIRROR, scale)  # anywhere on the table
+    assert flat == pytest.approx(np.mean(2 * np.abs(CANON[:, 0])) / scale)
+    folded = CANON.copy()
+    folded[:, 0] = np.abs(folded[:, 0])
+    assert halves_gap(place(folded, GOAL_POSE), MIRROR, scale) == pytest.approx(0.0, abs=1e-12)
+    beside = folded.copy()
+    left = CANON[:, 0] < 0
+    beside[left, 0] += CANON[:, 0].max()  # drawn over to lie next to the right half
+    assert halves_gap(beside, MIRROR, scale) > 0.8 * flat
+    with pytest.raises(ValueError, match="scale"):
+        halves_gap(CANON, MIRROR, 0.0)
+    with pytest.raises(ValueError, match="mirror_index"):
+        halves_gap(CANON, MIRROR[:-1], scale)
 
 
 # ----------------------------------------------------------------------------- units
