@@ -629,23 +629,25 @@ def evaluate_fold(tasks: str, *, n: int | None = None, starts: Sequence[str] = F
         Path(out).mkdir(parents=True, exist_ok=True)
         with _replacing(Path(out) / "run.json") as fh:
             fh.write(json.dumps(run, indent=1))
-    pending = sorted({i for _, i, _ in jobs})
-    if episode.get("references") and pending:
-        # One reference job per task first, in its own process, so every row of a task
-        # measures against it, and an episode's pybullet history is the same whichever
-        # starts run beside it (one made first in the episode's own process is another history).
-        keep = {k: episode[k] for k in ("backend", "target", "references") if k in episode}
-        refs = _bar(progress, len(pending), "funnels eval", "reference fold")
-        for i in map_jobs(store_reference_fold, [(path, i) for i in pending], workers, ray_address, keep):
-            if refs is not None:
-                refs.update(1)
-                refs.set_postfix_str(f"task {i}")
-        if refs is not None:
-            refs.close()
+    # One reference job per task, in its own process, before the task's rows: every row of
+    # a task measures against it, and an episode's pybullet history is the same whichever
+    # starts run beside it (one made first in the episode's own process is another history).
+    # A task's rows start as soon as its reference is stored, not after every task's.
+    first: dict[int, tuple] = {}
+    if episode.get("references"):
+        first = {i: (path, i) for i in sorted({i for _, i, _ in jobs})}
+    keep = {k: episode[k] for k in ("backend", "target", "references") if k in episode}
     bar = _bar(progress, len(jobs)) if jobs else None
-    for result in map_jobs(run_fold_episode, jobs, workers, ray_address, for_workers(episode)):
-        results.append(result)
-        _tick_fold(bar, result)
+    made = 0
+    for kind, value in map_jobs_after(store_reference_fold, first, keep, run_fold_episode, jobs, for_workers(episode),
+                                      needs=lambda job: job[1], workers=workers, ray_address=ray_address):
+        if kind == "first":
+            made += 1
+            if bar is not None:
+                bar.set_postfix_str(f"reference fold of task {value} stored ({made}/{len(first)})")
+            continue
+        results.append(value)
+        _tick_fold(bar, value)
         if out is not None:
             write_fold_results(sorted(results, key=_fold_order), out)
     if bar is not None:
@@ -774,6 +776,47 @@ def map_jobs(fn: Any, jobs: list[tuple], workers: int, ray_address: str | None, 
         for ref in pending:
             ray.cancel(ref, force=True)
         raise
+
+
+def map_jobs_after(first_fn: Any, first: dict[Any, tuple], first_kwargs: dict[str, Any], fn: Any, jobs: list[tuple],
+                   kwargs: dict[str, Any], *, needs: Any, workers: int, ray_address: str | None) -> Any:
+    """:func:`map_jobs` for jobs that each wait for one job of ``first`` (keyed by
+    ``needs(job)``; e.g. a task's reference fold before its rows). Yields ``("first",
+    value)`` and ``("job", value)`` as they finish. On Ray a job starts once its own
+    prerequisite is done, not after all of them, so results come from the start of a long
+    run; here (no workers) every ``first`` job runs, then the jobs, in order (one process:
+    its history stays as it was)."""
+    if workers == 0 and ray_address is None:
+        for args in first.values():
+            yield "first", first_fn(*args, **first_kwargs)
+        for job in jobs:
+            yield "job", fn(*job, **kwargs)
+        return
+    ray = init_ray(workers, ray_address)
+    first_remote = ray.remote(num_cpus=1, max_calls=1)(first_fn)
+    job_remote = ray.remote(num_cpus=1, max_calls=1)(_after)
+    submitted: dict[Any, Any] = {}
+    kinds: dict[Any, str] = {}
+    for job in jobs:  # in job order, each prerequisite just before its first job: Ray starts ready ones in order
+        key = needs(job)
+        if key in first and key not in submitted:
+            submitted[key] = first_remote.remote(*first[key], **first_kwargs)
+            kinds[submitted[key]] = "first"
+        kinds[job_remote.remote(fn, submitted.get(key), *job, **kwargs)] = "job"  # Ray waits for the ref
+    pending = list(kinds)
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield kinds[done[0]], ray.get(done[0])
+    except KeyboardInterrupt:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise
+
+
+def _after(fn: Any, _prerequisite: Any, *job: Any, **kwargs: Any) -> Any:
+    """``fn(*job)``, run by Ray once ``_prerequisite`` (an object ref) is ready."""
+    return fn(*job, **kwargs)
 
 
 def _tick_fold(bar: Any, r: FoldResult) -> None:
