@@ -15,6 +15,7 @@ can be made in several sittings and Ctrl-C loses only the folds running.
     python bench/fold_table.py --starts funnel --config lift.yaml --out runs/fold_table_lift  # other sim settings
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --threshold 0.2  # re-table
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --pictures docs/img/fold_threshold.png
+    python bench/fold_table.py --summarise runs/pants/folds.csv --measure halves_gap --threshold 0.1 --pictures P.png
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --before-after 2 --pictures docs/img/fold_before_after.png
 """
 
@@ -86,23 +87,40 @@ def write_before_after(images: Path, index: int, out: Path) -> None:
     cv2.imwrite(str(out), np.hstack(tiles))
 
 
-def write_threshold_pictures(results: list, images: Path, threshold: float, out: Path, per_side: int = 3) -> None:
+MEASURES = {"r_unf": "R_unf", "halves_gap": "gap"}  # FoldResult field: its label on a picture
+
+
+def either_side(results: list, threshold: float, measure: str = "r_unf", per_side: int = 3) -> tuple[list, list]:
+    """The ``per_side`` measured rows just under (or at) ``threshold`` by ``measure``, and
+    those just over it, each list in increasing order (rows not measured are left out)."""
+    def value(r) -> float:
+        return getattr(r, measure)
+
+    measured = sorted((r for r in results if not r.error and value(r) == value(r)), key=value)
+    return ([r for r in measured if value(r) <= threshold][-per_side:],
+            [r for r in measured if value(r) > threshold][:per_side])
+
+
+def write_threshold_pictures(results: list, images: Path, threshold: float, out: Path, per_side: int = 3,
+                             measure: str = "r_unf") -> None:
     """A sheet of (reference fold | fold) pairs: the ``per_side`` measured folds just under
     ``threshold`` in the left column, the ones just over it in the right, each labelled
-    with its R_unf."""
+    with its ``measure`` (a :data:`MEASURES` field of the rows)."""
     import cv2
     import numpy as np
 
-    measured = sorted((r for r in results if not r.error and r.r_unf == r.r_unf), key=lambda r: r.r_unf)
-    inside = [r for r in measured if r.r_unf <= threshold][-per_side:]
-    outside = [r for r in measured if r.r_unf > threshold][:per_side]
+    inside, outside = either_side(results, threshold, measure, per_side)
+
+    def value(r) -> float:
+        return getattr(r, measure)
 
     def pair(r: object | None, side: str) -> np.ndarray:
         if r is None:
             return np.full((240, 480, 3), 255, np.uint8)
         return np.hstack([
             _tile(images / f"{r.index:03d}_reference.png", f"task {r.index}: reference fold"),
-            _tile(images / f"{r.index:03d}_{r.start}_after.png", f"{r.start}: R_unf {r.r_unf:.3f} ({side})"),
+            _tile(images / f"{r.index:03d}_{r.start}_after.png",
+                  f"{r.start}: {MEASURES[measure]} {value(r):.3f} ({side})"),
         ])
 
     if not inside and not outside:
@@ -132,6 +150,8 @@ def main() -> None:
     parser.add_argument("--threshold", type=float, default=FOLD_SUCCESS_THRESHOLD, help="success: R_unf under this")
     parser.add_argument("--pictures", type=Path, help="with --summarise: write the folds just inside and just "
                                                       "outside the threshold, next to their references, to this PNG")
+    parser.add_argument("--measure", choices=sorted(MEASURES), default="r_unf",
+                        help="with --pictures: the measure the threshold is on (halves_gap: one half on the other)")
     parser.add_argument("--before-after", type=int, metavar="TASK",
                         help="with --pictures: instead, task TASK's crumpled start, funnel, fold and reference")
     args = parser.parse_args()
@@ -141,8 +161,8 @@ def main() -> None:
         return
     if args.summarise and args.pictures:
         write_threshold_pictures(evaluate.read_fold_results(args.summarise), args.summarise.parent / "images",
-                                 args.threshold, args.pictures)
-        print(f"pictures of the folds either side of R_unf {args.threshold} in {args.pictures}")
+                                 args.threshold, args.pictures, measure=args.measure)
+        print(f"pictures of the folds either side of {MEASURES[args.measure]} {args.threshold} in {args.pictures}")
         return
     if args.summarise:
         results = evaluate.read_fold_results(args.summarise)

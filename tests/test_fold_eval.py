@@ -143,6 +143,23 @@ def test_the_fold_tables_summary_counts_whose_keypoints_the_folds_used(tmp_path:
     assert bench.detectors_used(read_fold_results(write_fold_results(rows[3:], tmp_path))) == ""
 
 
+def test_threshold_pictures_pick_the_folds_either_side_by_the_measure_asked(tmp_path: Path) -> None:
+    """`--pictures --measure halves_gap` (the pants measure) picks by the halves' gap, read
+    back from the CSV; rows without it (older tables, broken episodes) are left out."""
+    rows = [FoldResult(0, "funnel", r_unf=0.10, halves_gap=0.30), FoldResult(1, "funnel", r_unf=0.30, halves_gap=0.05),
+            FoldResult(2, "funnel", r_unf=0.12, halves_gap=0.12), FoldResult(3, "funnel", r_unf=0.2),
+            FoldResult(4, "funnel", error="RuntimeError: broke")]
+    back = read_fold_results(write_fold_results(rows, tmp_path))
+    spec = importlib.util.spec_from_file_location("fold_table", REPO / "bench" / "fold_table.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    inside, outside = bench.either_side(back, 0.1, "halves_gap", per_side=2)
+    assert [r.index for r in inside] == [1] and [r.index for r in outside] == [2, 0]
+    inside, outside = bench.either_side(back, 0.15)  # R_unf, as before
+    assert [r.index for r in inside] == [0, 2] and [r.index for r in outside] == [3, 1]
+    assert summarise_fold(back)["funnel"]["halves_gap"] == pytest.approx((0.30 + 0.05 + 0.12) / 3)
+
+
 def test_the_fold_speed_bench_builds_the_trees_the_fold_table_runs() -> None:
     """bench/fold_speed.py's funnel and fold trees load (a change to the evaluation trees'
     fields once broke it at its first job) and hold the nodes of the fold table's funnel row."""
