@@ -27,6 +27,7 @@ from funnels.skills.policies.training import (
     Learner,
     TrainConfig,
     TrainingError,
+    expert_choice,
     load_train_config,
     nearest_selection,
     train,
@@ -254,6 +255,31 @@ def test_expert_actions_map_back_to_the_pixel_that_decodes_to_them(primitive: st
         pts = lambda a: np.array([a.left, a.right] if p == 0 else [a.pick, a.place])[:, :2]  # noqa: E731
         d = np.abs(np.sort(pts(again), axis=0) - np.sort(pts(action), axis=0)).max()
         assert d < 0.01, d
+
+
+def test_a_refused_mapped_expert_action_is_mapped_elsewhere_the_next_time() -> None:
+    """The expert is told the *mapped* actions it was refused, not its own, so it proposes
+    the same action again; the pixels refused on this cloth are left out of the mapping,
+    so the warm start tries another pixel rather than the refused one until the episode
+    ends (as it did: whole episodes of 6 refusals)."""
+    obs = _synthetic_obs()
+    cfg = ValueMapConfig.compact(search="full")
+    policy = ValueMapPolicy(cfg)
+    mask = obs.truth["mask"]
+    stack = policy.build_views(obs, None, mask)
+    valid = static_valid_masks(stack.lookup(mask), stack.rotations + stack.base_angle, cfg)
+    k, r, c = (int(x) for x in np.argwhere(valid[1])[len(np.argwhere(valid[1])) // 2])
+    same = decode_action(Selection("pick_place", k, r, c, 0.0), stack, obs, cfg)
+
+    class Stubborn:
+        def act(self, obs, target, **_):
+            return same
+
+    first = expert_choice(Stubborn(), policy, obs, None)
+    again = expert_choice(Stubborn(), policy, obs, None, refused=[first.action])
+    assert again.selection.key == first.selection.key  # what the expert alone would do
+    other = expert_choice(Stubborn(), policy, obs, None, refused=[first.action], exclude={first.selection.key})
+    assert other.selection.key != first.selection.key and other.map_error < 3.0  # a neighbour, nearly as close
 
 
 class _DragThenPickPlace:

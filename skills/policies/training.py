@@ -590,11 +590,15 @@ def policy_side_fling(expert: Any, obs: Observation, target: Pose2D, fling: Flin
 
 
 def expert_choice(expert: Any, policy: ValueMapPolicy, obs: Observation, target: Pose2D, *,
-                  refused: Sequence[Action] = (), execute: Literal["mapped", "expert"] = "mapped") -> Choice:
+                  refused: Sequence[Action] = (), execute: Literal["mapped", "expert"] = "mapped",
+                  exclude: set[tuple[int, int, int, int]] = frozenset()) -> Choice:
     """The expert's action mapped to the policy's nearest pixel (see the module docstring).
 
     With ``execute="mapped"`` an expert fling is first re-aimed for the policy's fling
-    convention (:func:`policy_side_fling`).
+    convention (:func:`policy_side_fling`). ``exclude``: selection keys refused on this
+    cloth; the expert only knows the mapped actions it was refused, which are not its
+    own, so it proposes the same action again, and without this it maps to the same
+    refused pixel until the episode ends (measured: whole warm-start episodes lost).
     """
     cfg = policy.config
     action = expert.act(obs, target, primitives=PRIMITIVES, refused=refused)
@@ -605,6 +609,8 @@ def expert_choice(expert: Any, policy: ValueMapPolicy, obs: Observation, target:
     mask = _mask(obs)
     stack = policy.build_views(obs, target, mask)
     valid = static_valid_masks(stack.lookup(mask), stack.rotations + stack.base_angle, cfg)
+    for p, k, row, col in exclude:
+        valid[p, k, row, col] = False
     sel, err = nearest_selection(action, stack, obs, cfg, valid)
     run = decode_action(sel, stack, obs, cfg) if execute == "mapped" else action
     return Choice(run, sel, stack, "expert", err)
@@ -726,7 +732,8 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
     while step < steps:
         try:
             if expert is not None:
-                choice = expert_choice(expert, policy, obs, target, refused=refused, execute=expert_execute)
+                choice = expert_choice(expert, policy, obs, target, refused=refused, execute=expert_execute,
+                                       exclude=exclude)
             else:
                 choice = choose_action(policy, obs, target, epsilon, rng, exclude=exclude, reachable=reachable)
         except ValueError as exc:
