@@ -145,6 +145,28 @@ def test_ctrl_c_mid_training_leaves_a_loadable_resumable_checkpoint(tasks, tmp_p
     assert resumed["episodes"] == 1 and resumed["steps"] >= summary["steps"]
 
 
+def test_sigterm_stops_training_as_ctrl_c_does(monkeypatch, capsys) -> None:
+    """A scheduler's stop (or `kill`; a background job ignores SIGINT) reaches training as
+    Ctrl-C does, so it saves its checkpoint (train's KeyboardInterrupt path, tested above)
+    and exits 130, instead of dying with the episodes since the last checkpoint."""
+    import os
+    import signal
+    import time
+
+    def train(*_, **__):
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+        except KeyboardInterrupt:
+            return {"interrupted": True}
+        return {"interrupted": False}
+
+    monkeypatch.setattr(training, "train", train)
+    before = signal.getsignal(signal.SIGTERM)
+    assert training.main(["--out", "unused"]) == 130
+    assert signal.getsignal(signal.SIGTERM) == before  # restored for whatever runs next
+
+
 # -------------------------------------------------------------------------- refusals
 @pytest.mark.slow
 def test_mismatched_or_corrupt_checkpoints_are_refused(run, tasks, tmp_path) -> None:

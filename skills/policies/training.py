@@ -78,6 +78,7 @@ import inspect
 import math
 import os
 import shutil
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -1266,6 +1267,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     args = ap.parse_args(argv)
     overrides = {} if args.episodes is None else {"episodes": args.episodes}
+    # SIGTERM (a scheduler's or `kill`'s stop; a background job ignores Ctrl-C's SIGINT)
+    # saves a resumable checkpoint as Ctrl-C does, instead of losing the episodes since the last.
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         config = load_train_config(args.config, overrides) if args.config else TrainConfig(**overrides)
         summary = train(config, args.out, resume=not args.no_resume, ray_address=args.ray_address,
@@ -1277,8 +1281,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CheckpointError, TrainingError, ValidationError, RayJoinError) as exc:
         print(f"funnels train funnel: {exc}", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(json.dumps(summary))
     return 130 if summary["interrupted"] else 0
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":
