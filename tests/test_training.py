@@ -302,6 +302,17 @@ def test_a_refused_mapped_expert_action_is_mapped_elsewhere_the_next_time() -> N
     assert again.selection.key == first.selection.key  # what the expert alone would do
     other = expert_choice(Stubborn(), policy, obs, None, refused=[first.action], exclude={first.selection.key})
     assert other.selection.key != first.selection.key and other.map_error < 3.0  # a neighbour, nearly as close
+    # With the backend's dry run, a mapped action it would refuse is not offered at all.
+    checked = []
+
+    def feasible(action):
+        checked.append(action)
+        return "PickPlace is infeasible: out of reach" if action == first.action else None
+
+    dry = expert_choice(Stubborn(), policy, obs, None, feasible=feasible)
+    assert dry.selection.key != first.selection.key and checked[0] == first.action and len(checked) == 2
+    hopeless = expert_choice(Stubborn(), policy, obs, None, feasible=lambda action: "infeasible")
+    assert len({hopeless.selection.key, first.selection.key}) == 2  # the last tried goes, to be refused
 
 
 class _DragThenPickPlace:

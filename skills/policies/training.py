@@ -590,9 +590,14 @@ def policy_side_fling(expert: Any, obs: Observation, target: Pose2D, fling: Flin
                  height=fling.height, direction=direction)
 
 
+#: Pixels a mapped expert action is tried at (nearest first) until the backend's dry run passes one.
+MAP_FEASIBLE_TRIES = 8
+
+
 def expert_choice(expert: Any, policy: ValueMapPolicy, obs: Observation, target: Pose2D, *,
                   refused: Sequence[Action] = (), execute: Literal["mapped", "expert"] = "mapped",
-                  exclude: set[tuple[int, int, int, int]] = frozenset()) -> Choice:
+                  exclude: set[tuple[int, int, int, int]] = frozenset(),
+                  feasible: Callable[[Action], str | None] | None = None) -> Choice:
     """The expert's action mapped to the policy's nearest pixel (see the module docstring).
 
     With ``execute="mapped"`` an expert fling is first re-aimed for the policy's fling
@@ -600,6 +605,9 @@ def expert_choice(expert: Any, policy: ValueMapPolicy, obs: Observation, target:
     cloth; the expert only knows the mapped actions it was refused, which are not its
     own, so it proposes the same action again, and without this it maps to the same
     refused pixel until the episode ends (measured: whole warm-start episodes lost).
+    ``feasible``: the backend's dry run; a mapped action it refuses (an arm out of reach,
+    the arms too close) is mapped again to the next nearest pixel, up to
+    :data:`MAP_FEASIBLE_TRIES` times, as the expert's own flings are chosen feasible.
     """
     cfg = policy.config
     action = expert.act(obs, target, primitives=PRIMITIVES, refused=refused)
@@ -612,8 +620,12 @@ def expert_choice(expert: Any, policy: ValueMapPolicy, obs: Observation, target:
     valid = static_valid_masks(stack.lookup(mask), stack.rotations + stack.base_angle, cfg)
     for p, k, row, col in exclude:
         valid[p, k, row, col] = False
-    sel, err = nearest_selection(action, stack, obs, cfg, valid)
-    run = decode_action(sel, stack, obs, cfg) if execute == "mapped" else action
+    for _ in range(MAP_FEASIBLE_TRIES if execute == "mapped" and feasible is not None else 1):
+        sel, err = nearest_selection(action, stack, obs, cfg, valid)
+        run = decode_action(sel, stack, obs, cfg) if execute == "mapped" else action
+        if feasible is None or execute != "mapped" or feasible(run) is None:
+            break
+        valid[sel.key] = False  # the last one left is run and refused, with its reason
     return Choice(run, sel, stack, "expert", err)
 
 
@@ -734,7 +746,7 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
         try:
             if expert is not None:
                 choice = expert_choice(expert, policy, obs, target, refused=refused, execute=expert_execute,
-                                       exclude=exclude)
+                                       exclude=exclude, feasible=getattr(backend, "check", None))
             else:
                 choice = choose_action(policy, obs, target, epsilon, rng, exclude=exclude, reachable=reachable)
         except ValueError as exc:
