@@ -145,26 +145,21 @@ def test_ctrl_c_mid_training_leaves_a_loadable_resumable_checkpoint(tasks, tmp_p
     assert resumed["episodes"] == 1 and resumed["steps"] >= summary["steps"]
 
 
-def test_sigterm_stops_training_as_ctrl_c_does(monkeypatch, capsys) -> None:
+def test_sigterm_stops_training_as_ctrl_c_does() -> None:
     """A scheduler's stop (or `kill`; a background job ignores SIGINT) reaches training as
     Ctrl-C does, so it saves its checkpoint (train's KeyboardInterrupt path, tested above)
-    and exits 130, instead of dying with the episodes since the last checkpoint."""
+    instead of dying with the episodes since the last checkpoint; the handler before it
+    (Ray's, in a real run) is back afterwards."""
     import os
     import signal
     import time
 
-    def train(*_, **__):
-        try:
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        with training.sigterm_as_ctrl_c():
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(5)
-        except KeyboardInterrupt:
-            return {"interrupted": True}
-        return {"interrupted": False}
-
-    monkeypatch.setattr(training, "train", train)
-    before = signal.getsignal(signal.SIGTERM)
-    assert training.main(["--out", "unused"]) == 130
-    assert signal.getsignal(signal.SIGTERM) == before  # restored for whatever runs next
+    assert signal.getsignal(signal.SIGTERM) == before
 
 
 # -------------------------------------------------------------------------- refusals

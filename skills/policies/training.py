@@ -73,6 +73,7 @@ included; on Ray, episodes in flight are dropped).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import inspect
 import math
@@ -80,10 +81,11 @@ import os
 import shutil
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal, Mapping, Sequence
+from typing import Any, Callable, Iterator, Literal, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -1148,56 +1150,57 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
         if progress:
             _progress(row, config.episodes, stats)
 
-    try:
-        if pool.local is not None:
-            pool.local.set_model(learner.model)
-            while may_dispatch():
-                ep = counters.next_episode
-                expert = ep < config.warm_start.episodes
-                eps = (0.0, 0.0) if expert else config.exploration.epsilons(counters.policy_steps)
-                counters.next_episode += 1
-                stats = pool.local.run(ep, eps, expert)
-                take(stats)
-                pool.local.set_model(learner.model)  # rebuild the fused inference copy
-        else:
-            ray = pool.ray
-            weights = ray.put(learner.cpu_state())
-            idle = list(pool.actors)
-            while True:
-                while idle and may_dispatch():
-                    actor = idle.pop()
+    with sigterm_as_ctrl_c():  # after Ray started (it sets its own)
+        try:
+            if pool.local is not None:
+                pool.local.set_model(learner.model)
+                while may_dispatch():
                     ep = counters.next_episode
                     expert = ep < config.warm_start.episodes
                     eps = (0.0, 0.0) if expert else config.exploration.epsilons(counters.policy_steps)
                     counters.next_episode += 1
-                    in_flight[actor.run.remote(ep, eps, expert, weights)] = (ep, actor)
-                if not in_flight:
-                    break
-                ready, _ = ray.wait(list(in_flight), num_returns=1)
-                _, actor = in_flight.pop(ready[0])
-                take(ray.get(ready[0]))
-                weights = ray.put(learner.cpu_state())
-                idle.append(actor)
-    except KeyboardInterrupt:
-        interrupted = True
-        if pool.local is not None and pool.local.sink:
-            # The interrupted episode's finished steps: kept, the episode not counted.
-            partial = list(pool.local.sink)
-            replay.extend(partial)
-            counters.steps += len(partial)
-            if partial[0].source == "expert":
-                counters.expert_steps += len(partial)
+                    stats = pool.local.run(ep, eps, expert)
+                    take(stats)
+                    pool.local.set_model(learner.model)  # rebuild the fused inference copy
             else:
-                counters.policy_steps += len(partial)
-        for ref in in_flight:
-            try:
-                pool.ray.cancel(ref, force=True)
-            except Exception:  # already finished or gone
-                pass
-    finally:
-        counters.wall_s = wall0 + time.monotonic() - start
-        save()
-        pool.close()
+                ray = pool.ray
+                weights = ray.put(learner.cpu_state())
+                idle = list(pool.actors)
+                while True:
+                    while idle and may_dispatch():
+                        actor = idle.pop()
+                        ep = counters.next_episode
+                        expert = ep < config.warm_start.episodes
+                        eps = (0.0, 0.0) if expert else config.exploration.epsilons(counters.policy_steps)
+                        counters.next_episode += 1
+                        in_flight[actor.run.remote(ep, eps, expert, weights)] = (ep, actor)
+                    if not in_flight:
+                        break
+                    ready, _ = ray.wait(list(in_flight), num_returns=1)
+                    _, actor = in_flight.pop(ready[0])
+                    take(ray.get(ready[0]))
+                    weights = ray.put(learner.cpu_state())
+                    idle.append(actor)
+        except KeyboardInterrupt:
+            interrupted = True
+            if pool.local is not None and pool.local.sink:
+                # The interrupted episode's finished steps: kept, the episode not counted.
+                partial = list(pool.local.sink)
+                replay.extend(partial)
+                counters.steps += len(partial)
+                if partial[0].source == "expert":
+                    counters.expert_steps += len(partial)
+                else:
+                    counters.policy_steps += len(partial)
+            for ref in in_flight:
+                try:
+                    pool.ray.cancel(ref, force=True)
+                except Exception:  # already finished or gone
+                    pass
+        finally:
+            counters.wall_s = wall0 + time.monotonic() - start
+            save()
+            pool.close()
     return {"checkpoint": str(ckpt), "curve": str(out / CURVE_NAME), "interrupted": interrupted,
             "episodes": counters.episodes, "steps": counters.steps, "policy_steps": counters.policy_steps,
             "expert_steps": counters.expert_steps, "updates": counters.updates, "replay": len(replay),
@@ -1279,9 +1282,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     args = ap.parse_args(argv)
     overrides = {} if args.episodes is None else {"episodes": args.episodes}
-    # SIGTERM (a scheduler's or `kill`'s stop; a background job ignores Ctrl-C's SIGINT)
-    # saves a resumable checkpoint as Ctrl-C does, instead of losing the episodes since the last.
-    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         config = load_train_config(args.config, overrides) if args.config else TrainConfig(**overrides)
         summary = train(config, args.out, resume=not args.no_resume, ray_address=args.ray_address,
@@ -1293,14 +1293,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CheckpointError, TrainingError, ValidationError, RayJoinError) as exc:
         print(f"funnels train funnel: {exc}", file=sys.stderr)
         return 2
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     print(json.dumps(summary))
     return 130 if summary["interrupted"] else 0
 
 
-def _interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
+@contextlib.contextmanager
+def sigterm_as_ctrl_c() -> Iterator[None]:
+    """SIGTERM (a scheduler's or `kill`'s stop; a background job ignores Ctrl-C's SIGINT)
+    raises KeyboardInterrupt, so training saves its checkpoint as on Ctrl-C instead of
+    losing the episodes since the last one. Enter it after Ray starts: ``ray.init``
+    installs a SIGTERM handler of its own in the driver (measured: it killed the run)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signals are the main thread's
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":
