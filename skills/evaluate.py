@@ -782,10 +782,11 @@ def map_jobs_after(first_fn: Any, first: dict[Any, tuple], first_kwargs: dict[st
                    kwargs: dict[str, Any], *, needs: Any, workers: int, ray_address: str | None) -> Any:
     """:func:`map_jobs` for jobs that each wait for one job of ``first`` (keyed by
     ``needs(job)``; e.g. a task's reference fold before its rows). Yields ``("first",
-    value)`` and ``("job", value)`` as they finish. On Ray a job starts once its own
-    prerequisite is done, not after all of them, so results come from the start of a long
-    run; here (no workers) every ``first`` job runs, then the jobs, in order (one process:
-    its history stays as it was)."""
+    value)`` and ``("job", value)`` as they finish. On Ray, ``workers`` run at once, each
+    free one taking the earliest job that can start in the order prerequisite, its first
+    job, next prerequisite, ..., so results come from the start of a long run (left to
+    itself, Ray ran every prerequisite first: measured). Here (no workers) every
+    ``first`` job runs, then the jobs, in order (one process: its history as it was)."""
     if workers == 0 and ray_address is None:
         for args in first.values():
             yield "first", first_fn(*args, **first_kwargs)
@@ -793,30 +794,39 @@ def map_jobs_after(first_fn: Any, first: dict[Any, tuple], first_kwargs: dict[st
             yield "job", fn(*job, **kwargs)
         return
     ray = init_ray(workers, ray_address)
-    first_remote = ray.remote(num_cpus=1, max_calls=1)(first_fn)
-    job_remote = ray.remote(num_cpus=1, max_calls=1)(_after)
-    submitted: dict[Any, Any] = {}
-    kinds: dict[Any, str] = {}
-    for job in jobs:  # in job order, each prerequisite just before its first job: Ray starts ready ones in order
+    remotes = {"first": (ray.remote(num_cpus=1, max_calls=1)(first_fn), first_kwargs),
+               "job": (ray.remote(num_cpus=1, max_calls=1)(fn), kwargs)}
+    queue: list[tuple[str, Any, tuple]] = []
+    for job in jobs:
         key = needs(job)
-        if key in first and key not in submitted:
-            submitted[key] = first_remote.remote(*first[key], **first_kwargs)
-            kinds[submitted[key]] = "first"
-        kinds[job_remote.remote(fn, submitted.get(key), *job, **kwargs)] = "job"  # Ray waits for the ref
-    pending = list(kinds)
+        if key in first and not any(kind == "first" and k == key for kind, k, _ in queue):
+            queue.append(("first", key, first[key]))
+        queue.append(("job", key, job))
+    stored: set[Any] = set()  # keys whose prerequisite finished
+
+    def can_start(item: tuple[str, Any, tuple]) -> bool:
+        return item[0] == "first" or item[1] not in first or item[1] in stored
+
+    running: dict[Any, tuple[str, Any]] = {}
     try:
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            yield kinds[done[0]], ray.get(done[0])
+        while queue or running:
+            while len(running) < max(workers, 1):
+                i = next((i for i, item in enumerate(queue) if can_start(item)), None)
+                if i is None:
+                    break
+                kind, key, args = queue.pop(i)
+                remote, extra = remotes[kind]
+                running[remote.remote(*args, **extra)] = (kind, key)
+            done, _ = ray.wait(list(running), num_returns=1)
+            kind, key = running.pop(done[0])
+            value = ray.get(done[0])
+            if kind == "first":
+                stored.add(key)
+            yield kind, value
     except KeyboardInterrupt:
-        for ref in pending:
+        for ref in running:
             ray.cancel(ref, force=True)
         raise
-
-
-def _after(fn: Any, _prerequisite: Any, *job: Any, **kwargs: Any) -> Any:
-    """``fn(*job)``, run by Ray once ``_prerequisite`` (an object ref) is ready."""
-    return fn(*job, **kwargs)
 
 
 def _tick_fold(bar: Any, r: FoldResult) -> None:

@@ -476,14 +476,15 @@ def test_a_fold_table_stopped_half_way_goes_on_where_it_stopped(tmp_path: Path, 
 
 def test_a_tasks_rows_wait_for_its_own_reference_and_not_for_every_tasks(tmp_path: Path) -> None:
     """The fold table's reference folds (one process each, before the task's rows) no
-    longer all run before the first row: on Ray each row waits for its own task's. Stand-in
-    jobs: a prerequisite writes a file its rows read (a row run before it would fail)."""
+    longer all run before the first row: on Ray each free worker takes the earliest job
+    that can start, a row once its own task's reference is stored. Stand-in jobs: a
+    prerequisite writes a file its rows read (a row run before it would fail)."""
     from funnels.skills import evaluate
 
     files = {i: tmp_path / f"{i}.txt" for i in range(4)}
     first = {i: (f, f"reference {i}") for i, f in files.items()}
     jobs = [(files[i],) for i in (0, 1, 2, 3, 0, 2)]
-    for workers in (0, 2):  # here, then on a local Ray
+    for workers in (0, 1):  # here, then on a local Ray with one worker
         for f in files.values():
             f.unlink(missing_ok=True)
         try:
@@ -497,8 +498,11 @@ def test_a_tasks_rows_wait_for_its_own_reference_and_not_for_every_tasks(tmp_pat
                 ray.shutdown()
         assert sorted(v for k, v in got if k == "job") == sorted(f"reference {i}" for i in (0, 1, 2, 3, 0, 2))
         assert sorted(v for k, v in got if k == "first") == [11] * 4  # characters written: once per task
+        kinds = [k for k, _ in got]
         if workers == 0:  # in one process: every reference, then the rows in order (its history as before)
-            assert [k for k, _ in got] == ["first"] * 4 + ["job"] * 6
+            assert kinds == ["first"] * 4 + ["job"] * 6
+        if workers == 1:  # one at a time: each task's first row right after its reference
+            assert kinds == ["first", "job"] * 4 + ["job"] * 2
 
 
 def test_eval_config_reaches_every_episode_and_a_bad_one_names_its_line(tmp_path: Path, capsys,
