@@ -15,7 +15,8 @@ can be made in several sittings and Ctrl-C loses only the folds running.
     python bench/fold_table.py --starts funnel --config lift.yaml --out runs/fold_table_lift  # other sim settings
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --threshold 0.2  # re-table
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --pictures docs/img/fold_threshold.png
-    python bench/fold_table.py --summarise runs/pants/folds.csv --measure halves_gap --threshold 0.1 --pictures P.png
+    python bench/fold_table.py --summarise runs/pants/folds.csv --threshold 0.2 --halves-threshold 0.18  # pants
+    python bench/fold_table.py --summarise runs/pants/folds.csv --measure halves_gap --threshold 0.18 --pictures P.png
     python bench/fold_table.py --summarise runs/fold_table/folds.csv --before-after 2 --pictures docs/img/fold_before_after.png
 """
 
@@ -147,7 +148,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/fold_table"))
     parser.add_argument("--config", type=Path, help="sim settings for every episode (YAML, as `funnels run --config`)")
     parser.add_argument("--summarise", type=Path, help="only re-table this folds.csv (no simulation)")
-    parser.add_argument("--threshold", type=float, default=FOLD_SUCCESS_THRESHOLD, help="success: R_unf under this")
+    parser.add_argument("--threshold", type=float,
+                        help="success: R_unf under this (default: measure_fold's verdict, by the garment's thresholds; "
+                             f"with --pictures, {FOLD_SUCCESS_THRESHOLD})")
+    parser.add_argument("--halves-threshold", type=float,
+                        help="with --summarise: success also needs the halves' gap under this (pants: 0.18)")
     parser.add_argument("--pictures", type=Path, help="with --summarise: write the folds just inside and just "
                                                       "outside the threshold, next to their references, to this PNG")
     parser.add_argument("--measure", choices=sorted(MEASURES), default="r_unf",
@@ -160,13 +165,15 @@ def main() -> None:
         print(f"task {args.before_after} before and after in {args.pictures}")
         return
     if args.summarise and args.pictures:
+        if args.threshold is None:
+            args.threshold = FOLD_SUCCESS_THRESHOLD
         write_threshold_pictures(evaluate.read_fold_results(args.summarise), args.summarise.parent / "images",
                                  args.threshold, args.pictures, measure=args.measure)
         print(f"pictures of the folds either side of {MEASURES[args.measure]} {args.threshold} in {args.pictures}")
         return
     if args.summarise:
         results = evaluate.read_fold_results(args.summarise)
-        summary = evaluate.summarise_fold(results, args.threshold)
+        summary = evaluate.summarise_fold(results, args.threshold, args.halves_threshold)
         print(evaluate.format_fold_table(summary))
         cells = ", ".join(f"{k} {100 * v['success']:.1f}%" for k, v in summary.items())
         # Rows per start, not distinct indices: CSVs of two task sets joined repeat indices.
@@ -177,7 +184,10 @@ def main() -> None:
         used = detectors_used(results)
         if used:
             print(f"folds planned from the keypoints of: {used}")
-        print(f"fold success (R_unf <= {args.threshold}) on {tasks} tasks: {cells}")
+        judged = " and ".join(([f"R_unf <= {args.threshold}"] if args.threshold is not None else []) +
+                              ([f"gap <= {args.halves_threshold}"] if args.halves_threshold is not None else [])) \
+            or "as measured"
+        print(f"fold success ({judged}) on {tasks} tasks: {cells}")
         return
     from funnels.behaviours.cli import load_backend_config, policy_spec
     from funnels.behaviours.errors import TreeError

@@ -34,6 +34,16 @@ half way, sleeves left out) 0.251-0.266. The sim's own noise is of that size: th
 folds from one start, run after different histories in a process, ended R_unf 0.12-0.18
 apart (docs/sim.md), so a paper-like 0.10 would fail good folds by noise alone."""
 
+PANTS_FOLD_SUCCESS = (0.20, 0.18)
+"""Pants: (R_unf, halves' gap) both at or under which a fold counts as a success. R_unf
+alone cannot tell a pants fold from a ring (one leg drawn beside the other): on 8 unseen
+hard pants (session 34, docs/img/pants_fold_gap.png) the two rings scored R_unf 0.104 and
+0.116, the two folds 0.088 and 0.178. The halves' gap tells them apart: the folds 0.140
+and 0.153, the rings 0.211 and 0.239, a fold that barely moved 0.291; the tasks' own
+reference folds 0.124-0.160, the flat pants 0.36-0.42. So the gap decides (0.18, over
+every reference and under every ring), and R_unf 0.2 (the shirts' 0.15 failed one of
+the two folds) only asks for the reference's compact shape. Five folds: provisional."""
+
 
 REFERENCE_LIFT = 0.12
 """The reference fold's lift: the fold skills' default (FoldParams.lift)."""
@@ -105,11 +115,22 @@ class ResetGarment(FunnelsBehaviour):
         return Status.SUCCESS
 
 
+def fold_thresholds(garment: str, threshold: float | None = None,
+                    halves_threshold: float | None = None) -> tuple[float, float | None]:
+    """(R_unf threshold, halves' gap threshold or None) of a fold of ``garment``: the
+    given ones, else the garment's (:data:`FOLD_SUCCESS_THRESHOLD`, :data:`PANTS_FOLD_SUCCESS`)."""
+    r_unf, gap = PANTS_FOLD_SUCCESS if garment == "pants" else (FOLD_SUCCESS_THRESHOLD, None)
+    return (r_unf if threshold is None else threshold), (gap if halves_threshold is None else halves_threshold)
+
+
 class MeasureFoldParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     target: Target = Input(Target(), description="the pose the garment was funnelled to")
     garment: Literal["shirt", "pants"] = Field("shirt", description="which fold sequence was applied")
-    threshold: float = Field(FOLD_SUCCESS_THRESHOLD, gt=0, description="R_unf under which the fold succeeded")
+    threshold: float | None = Field(None, gt=0, description="R_unf under which the fold succeeded (default: the "
+                                    "garment's: shirt 0.15, pants 0.2)")
+    halves_threshold: float | None = Field(None, gt=0, description="halves' gap under which the fold succeeded "
+                                           "(default: the garment's: pants 0.18; shirts are not judged by it)")
     lift: float = Field(REFERENCE_LIFT, gt=0, description="lift of the reference fold (as the fold skills')")
     speed: float = Field(REFERENCE_SPEED, gt=0, le=1.0, description="speed of the reference fold while holding the "
                          "cloth (as the fold skills')")
@@ -176,16 +197,19 @@ class MeasureFold(FunnelsBehaviour):
         r_unf = min(as_is, mirrored)
         # The paper also reports success by R_CA (the fold's shape after the best rigid fit).
         r_ca = float(rewards(verts, reference, canonical=canonical, mirror_index=mirror_index).r_ca)
-        # Reported, not judged (yet): near zero when one half lies on the other (pants).
+        # Near zero when one half lies on the other: what tells a pants fold from a ring.
         gap = halves_gap(verts, mirror_index, scale) if mirror_index is not None else math.nan
-        success = r_unf <= p.threshold
+        threshold, halves_threshold = fold_thresholds(p.garment, p.threshold, p.halves_threshold)
+        success = r_unf <= threshold and (halves_threshold is None or gap <= halves_threshold)
         self.write("result", {"success": bool(success), "r_unf": r_unf, "r_ca": r_ca, "halves_gap": gap,
-                              "threshold": p.threshold, "flipped": bool(flipped)})
+                              "threshold": threshold, "halves_threshold": halves_threshold,
+                              "flipped": bool(flipped)})
         self.log.image("camera/rgb", obs.rgb)  # the folded garment, as measured
         self.log.scalar("metrics/fold_r_unf", r_unf)
         self.log.scalar("metrics/fold_r_ca", r_ca)
         if gap == gap:  # NaN: the backend gives no mirror correspondence
             self.log.scalar("metrics/fold_halves_gap", gap)
+        judged = f", halves' gap {gap:.3f} (threshold {halves_threshold})" if halves_threshold is not None else ""
         self.feedback_message = (f"fold {'succeeded' if success else 'failed'}: R_unf {r_unf:.3f} "
-                                 f"(threshold {p.threshold}), R_CA {r_ca:.3f}")
+                                 f"(threshold {threshold}){judged}, R_CA {r_ca:.3f}")
         return Status.SUCCESS

@@ -840,14 +840,24 @@ def _tick_fold(bar: Any, r: FoldResult) -> None:
         print(f"funnels eval: task {r.index} ({r.start}): {r.error}", file=sys.stderr)
 
 
-def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None) -> dict[str, dict[str, float]]:
-    """Per start: success rate by R_unf (and by R_CA) under ``threshold`` (default
-    measure_fold's) with its standard error, mean R_unf / R_CA, the IoU the fold began
-    from, and the count. A broken episode, or one whose unfolding or fold failed, counts
-    as a failure."""
+def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None,
+                   halves_threshold: float | None = None) -> dict[str, dict[str, float]]:
+    """Per start: success rate with its standard error (by default measure_fold's own
+    verdict, by the garment's thresholds; given either threshold, R_unf under
+    ``threshold`` (default the shirts') and the halves' gap under ``halves_threshold``
+    where given), the rate by R_CA (under ``threshold``), mean R_unf / R_CA, the IoU the
+    fold began from, and the count. A broken episode, or one whose unfolding or fold
+    failed, counts as a failure."""
     from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD
 
+    rejudge = threshold is not None or halves_threshold is not None
     threshold = FOLD_SUCCESS_THRESHOLD if threshold is None else threshold
+
+    def judged(r: FoldResult) -> bool:
+        if not rejudge:
+            return r.success
+        return r.r_unf <= threshold and (halves_threshold is None or r.halves_gap <= halves_threshold)
+
     out: dict[str, dict[str, float]] = {}
     for start in FOLD_STARTS:
         rows = [r for r in results if r.start == start]
@@ -855,7 +865,7 @@ def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None
             continue
         # A fold a skill refused or failed (a blow-up, restored) is a failure even if what it
         # left measures close: fold_shirt.yaml stops there. NaN compares False.
-        ok = np.array([r.r_unf <= threshold and not r.fold_error for r in rows], dtype=float)
+        ok = np.array([judged(r) and not r.fold_error for r in rows], dtype=float)
         ok_ca = np.array([r.r_ca <= threshold and not r.fold_error for r in rows], dtype=float)
         measured = [r for r in rows if not r.error]
         out[start] = {

@@ -158,6 +158,9 @@ def test_threshold_pictures_pick_the_folds_either_side_by_the_measure_asked(tmp_
     inside, outside = bench.either_side(back, 0.15)  # R_unf, as before
     assert [r.index for r in inside] == [0, 2] and [r.index for r in outside] == [3, 1]
     assert summarise_fold(back)["funnel"]["halves_gap"] == pytest.approx((0.30 + 0.05 + 0.12) / 3)
+    # Re-judged as pants (--threshold 0.2 --halves-threshold ...): both must pass; no gap, no pass.
+    assert summarise_fold(back, 0.2, 0.15)["funnel"]["success"] == pytest.approx(1 / 5)  # task 2 only
+    assert summarise_fold(back, 0.2)["funnel"]["success"] == pytest.approx(3 / 5)  # R_unf alone: 0, 2, 3
 
 
 def test_the_fold_speed_bench_builds_the_trees_the_fold_table_runs() -> None:
@@ -274,6 +277,42 @@ def test_a_fold_lying_flipped_over_is_measured_against_the_reference_turned_over
                                                                   rel=0.05)
     finally:
         sim.close()
+
+
+def test_a_pants_fold_is_judged_by_its_halves_gap_as_well(monkeypatch) -> None:
+    """A pants fold must lay one leg on the other (halves' gap <= 0.18) as well as match the
+    reference's shape (R_unf <= 0.2): R_unf alone scored rings (a leg drawn beside the
+    other) as successes. A garment lying exactly as a stand-in reference that is the flat
+    pants (R_unf 0, legs apart) fails as pants and passes as a shirt, whose fold has no
+    mirror halves to judge."""
+    import py_trees
+
+    from funnels.behaviours import runner
+    from funnels.behaviours.tick_log import NullLog
+    from funnels.robots.sim.backend import SimBackend
+    from funnels.robots.sim.tasks import make_task, place
+    from funnels.skills import episode
+    from funnels.skills.evaluate import MEASURE_TREE, tree_from_text
+
+    assert episode.fold_thresholds("pants") == (0.20, 0.18) and episode.fold_thresholds("shirt") == (0.15, None)
+    assert episode.fold_thresholds("pants", 0.3, 0.1) == (0.3, 0.1)
+    sim = SimBackend(image_size=64, category="pants")
+    try:
+        sim.reset(make_task("pants", "canonical", 0, 0, world=sim.world))
+        flat = place(sim.task.goal_canonical, (0.0, 0.0, 0.0))
+        sim.world.set_vertices(flat)
+        monkeypatch.setattr(episode, "reference_fold", lambda *a, **k: flat.copy())
+        verdict = {}
+        for garment in ("pants", "shirt"):
+            text = MEASURE_TREE.format(target='{"x": 0, "y": 0, "theta": 0}', category=garment)
+            assert runner.run(tree_from_text(text, "measure"), sim, NullLog()).status == "SUCCESS"
+            verdict[garment] = dict(py_trees.blackboard.Blackboard.storage["/fold"])
+    finally:
+        sim.close()
+    pants, shirt = verdict["pants"], verdict["shirt"]
+    assert pants["r_unf"] < 1e-3 and pants["halves_gap"] > 0.3  # the legs lie apart
+    assert not pants["success"] and pants["halves_threshold"] == 0.18 and pants["threshold"] == 0.2
+    assert shirt["success"] and shirt["halves_threshold"] is None
 
 
 def test_the_funnel_row_runs_what_fold_shirt_runs() -> None:

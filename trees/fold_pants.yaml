@@ -3,7 +3,7 @@ name: fold_pants
 description: Funnel a crumpled pair of pants, find its keypoints, fold it in half lengthwise.
 blackboard:
   target: {x: 0.0, y: 0.0, theta: 0.0}
-report: [fold.success, fold.r_unf, funnel.iou, funnel.steps]
+report: [fold.success, fold.r_unf, fold.halves_gap, funnel.iou, funnel.steps]
 backend:
   sim: {category: pants}
 root:
