@@ -1,4 +1,4 @@
-"""Keypoint detectors on funnelled shirts, against the simulator's truth, per keypoint.
+"""Keypoint detectors on funnelled garments, against the simulator's truth, per keypoint.
 
 The flat-shirt numbers of bench/keypoint_error.py are lower bounds: a funnelled shirt is
 wrinkled, its collar bunched, a sleeve sometimes folded back. This bench reads views saved
@@ -19,6 +19,9 @@ funnel table: ``NNN_final.png``, ``_final_depth.npy``,
 prints, per keypoint, the mean and largest distance on the table (cm) and the mean offset
 along the body axis (+: towards the waist), then one summary line. ``--min-iou`` keeps the
 views whose IoU reached it (a funnel table's final views; a fold table's start at 0.75).
+The garment is the saved truth's (shirts, pants: `funnels eval fold --tasks pants.npz
+--images --out F`, then this on F); the learned detector runs where its category has a
+checkpoint (only shirts ship one).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import argparse
 import csv
 import json
 import sys
+from collections import defaultdict
 from pathlib import Path
 
 import cv2
@@ -41,8 +45,8 @@ DETECTORS = ("template", "learned")
 
 
 def views(folder: Path, min_iou: float = 0.0):
-    """(task, observation, truth points {name: (3,)}, fold succeeded or None) per saved
-    funnelled view with the simulator's keypoints."""
+    """(task, observation, truth points {name: (3,)}, fold succeeded or None, category) per
+    saved funnelled view with the simulator's keypoints."""
     outcome = {}
     if (folder / "folds.csv").exists():
         with (folder / "folds.csv").open() as fh:
@@ -63,7 +67,8 @@ def views(folder: Path, min_iou: float = 0.0):
         depth = np.load(path.parent / f"{task:03d}_{depth_name}.npy")
         camera = make_camera(CameraConfig(), rgb.shape[1])
         points = {n: np.asarray(p, dtype=np.float64) for n, p in truth["points"].items()}
-        yield task, Observation(rgb, depth, camera, 0.0), points, outcome.get(task)
+        category = truth.get("category", "shirt")  # saved since session 11; shirts before
+        yield task, Observation(rgb, depth, camera, 0.0), points, outcome.get(task), category
 
 
 def draw(path: Path, obs: Observation, truth: dict, found: dict[str, dict]) -> None:
@@ -80,24 +85,37 @@ def draw(path: Path, obs: Observation, truth: dict, found: dict[str, dict]) -> N
     cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
 
+#: The keypoints whose midpoints give a garment's body axis (top, then bottom).
+AXIS = {"shirt": (("left_shoulder", "right_shoulder"), ("left_waist", "right_waist")),
+        "pants": (("left_waist", "right_waist"), ("left_leg", "right_leg"))}
+
+
 def main(folder: Path, min_iou: float = 0.0, drawn: Path | None = None) -> int:
-    names = names_for("shirt")
-    model = KeypointModel.load(default_checkpoint("shirt"), category="shirt")
-    dist = {d: {n: [] for n in names} for d in DETECTORS}
-    along = {d: {n: [] for n in names} for d in DETECTORS}
+    models: dict[str, KeypointModel | None] = {}  # per category; None: it has no learned checkpoint
+    dist = {d: defaultdict(list) for d in DETECTORS}
+    along = {d: defaultdict(list) for d in DETECTORS}
     refused = {d: 0 for d in DETECTORS}
     per_task = []
     count = 0
-    for task, obs, truth, ok in views(folder, min_iou):
+    categories = set()
+    for task, obs, truth, ok, category in views(folder, min_iou):
         count += 1
-        top = (truth["left_shoulder"] + truth["right_shoulder"]) / 2
-        bottom = (truth["left_waist"] + truth["right_waist"]) / 2
+        categories.add(category)
+        names = names_for(category)
+        if category not in models:
+            ckpt = default_checkpoint(category)
+            models[category] = KeypointModel.load(ckpt, category=category) if ckpt.exists() else None
+        (t0, t1), (b0, b1) = AXIS.get(category, AXIS["shirt"])
+        top, bottom = (truth[t0] + truth[t1]) / 2, (truth[b0] + truth[b1]) / 2
         axis = (bottom - top)[:2] / np.linalg.norm((bottom - top)[:2])
         row = [task, "ok" if ok else ("failed" if ok is not None else "?")]
         seen = {}
         for det in DETECTORS:
+            if det == "learned" and models[category] is None:
+                row.append("no checkpoint")
+                continue
             try:
-                kp = detect_keypoints(obs, detector=det, category="shirt", model=model)
+                kp = detect_keypoints(obs, detector=det, category=category, model=models[category])
             except KeypointError as exc:
                 refused[det] += 1
                 row.append(f"refused ({exc})"[:40])
@@ -127,7 +145,7 @@ def main(folder: Path, min_iou: float = 0.0, drawn: Path | None = None) -> int:
         print(f"{row[0]:>5} {row[1]:>7} " + " ".join(f"{c:>12}" for c in row[2:]))
     print()
     print(f"{'keypoint':<16}" + "".join(f"{d + ' mean':>15}{'max':>7}{'along':>7}" for d in DETECTORS))
-    for n in names:
+    for n in dict.fromkeys(n for d in DETECTORS for n in dist[d]):
         cells = ""
         for d in DETECTORS:
             v = dist[d][n]
@@ -135,7 +153,7 @@ def main(folder: Path, min_iou: float = 0.0, drawn: Path | None = None) -> int:
         print(f"{n:<16}{cells}")
     summary = ", ".join(f"{d} {np.mean([e for v in dist[d].values() for e in v]):.1f} cm ({refused[d]} refused)"
                         for d in DETECTORS if any(dist[d].values()))
-    print(f"keypoint error on {count} funnelled hard shirts against the truth: {summary}")
+    print(f"keypoint error on {count} funnelled hard {'/'.join(sorted(categories))} against the truth: {summary}")
     return 0
 
 
