@@ -289,7 +289,8 @@ def test_a_refused_mapped_expert_action_is_mapped_elsewhere_the_next_time() -> N
     same = decode_action(Selection("pick_place", k, r, c, 0.0), stack, obs, cfg)
 
     class Stubborn:
-        def act(self, obs, target, **_):
+        def act(self, obs, target, **kwargs):
+            self.feasible = kwargs.get("feasible")
             return same
 
     first = expert_choice(Stubborn(), policy, obs, None)
@@ -304,8 +305,10 @@ def test_a_refused_mapped_expert_action_is_mapped_elsewhere_the_next_time() -> N
         checked.append(action)
         return "PickPlace is infeasible: out of reach" if action == first.action else None
 
-    dry = expert_choice(Stubborn(), policy, obs, None, feasible=feasible)
+    expert = Stubborn()
+    dry = expert_choice(expert, policy, obs, None, feasible=feasible)
     assert dry.selection.key != first.selection.key and checked[0] == first.action and len(checked) == 2
+    assert expert.feasible is feasible  # the expert chooses among its own candidates with it too
     hopeless = expert_choice(Stubborn(), policy, obs, None, feasible=lambda action: "infeasible")
     assert len({hopeless.selection.key, first.selection.key}) == 2  # the last tried goes, to be refused
 

@@ -607,12 +607,14 @@ def expert_choice(expert: Any, policy: ValueMapPolicy, obs: Observation, target:
     cloth; the expert only knows the mapped actions it was refused, which are not its
     own, so it proposes the same action again, and without this it maps to the same
     refused pixel until the episode ends (measured: whole warm-start episodes lost).
-    ``feasible``: the backend's dry run; a mapped action it refuses (an arm out of reach,
-    the arms too close) is mapped again to the next nearest pixel, up to
-    :data:`MAP_FEASIBLE_TRIES` times, as the expert's own flings are chosen feasible.
+    ``feasible``: the backend's dry run, given to the expert (which then offers a fling the
+    arms can do, as in a tree); a mapped action it refuses (an arm out of reach, the arms
+    too close) is mapped again to the next nearest pixel, up to :data:`MAP_FEASIBLE_TRIES`
+    times.
     """
     cfg = policy.config
-    action = expert.act(obs, target, primitives=PRIMITIVES, refused=refused)
+    # With the dry run the expert picks a fling the arms can do (or recentres), as in a tree.
+    action = expert.act(obs, target, primitives=PRIMITIVES, refused=refused, feasible=feasible)
     if isinstance(action, DualPickPlace):  # a recentring drag: runs as it is, teaches nothing
         return Choice(action, None, None, "expert")
     if execute == "mapped" and isinstance(action, Fling):
