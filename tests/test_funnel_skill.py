@@ -515,8 +515,8 @@ def test_funnel_eval_images_are_what_keypoint_funnelled_reads(tmp_path: Path) ->
     spec = importlib.util.spec_from_file_location("keypoint_funnelled", ROOT / "bench" / "keypoint_funnelled.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    [(task, seen, truth, outcome)] = list(bench.views(tmp_path))
-    assert task == 7 and outcome is None
+    [(task, seen, truth, outcome, category)] = list(bench.views(tmp_path))
+    assert task == 7 and outcome is None and category == "shirt"
     assert np.array_equal(seen.rgb, rgb) and np.array_equal(seen.depth, depth)
     assert {n: list(p) for n, p in truth.items()} == keypoints
     assert list(bench.views(tmp_path, min_iou=0.75)) == []  # a view short of a fold's start
