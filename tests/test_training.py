@@ -12,6 +12,7 @@ import csv
 import shutil
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -247,14 +248,19 @@ def _synthetic_obs(size: int = 128) -> Observation:
     return Observation(rgb=rgb, depth=depth, camera=cam, time=0.0, truth=truth)
 
 
-@pytest.mark.parametrize("primitive", ["fling", "pick_place"])
-def test_expert_actions_map_back_to_the_pixel_that_decodes_to_them(primitive: str) -> None:
+def _synthetic_views() -> tuple[Observation, ValueMapConfig, ValueMapPolicy, Any, np.ndarray]:
+    """The synthetic view, the compact policy's config, policy, view stack and valid pixels."""
     obs = _synthetic_obs()
     cfg = ValueMapConfig.compact(search="full")
     policy = ValueMapPolicy(cfg)
     mask = obs.truth["mask"]
     stack = policy.build_views(obs, None, mask)
-    valid = static_valid_masks(stack.lookup(mask), stack.rotations + stack.base_angle, cfg)
+    return obs, cfg, policy, stack, static_valid_masks(stack.lookup(mask), stack.rotations + stack.base_angle, cfg)
+
+
+@pytest.mark.parametrize("primitive", ["fling", "pick_place"])
+def test_expert_actions_map_back_to_the_pixel_that_decodes_to_them(primitive: str) -> None:
+    obs, cfg, policy, stack, valid = _synthetic_views()
     p = ("fling", "pick_place").index(primitive)
     rng = np.random.default_rng(4)
     for _ in range(5):
@@ -279,12 +285,7 @@ def test_a_refused_mapped_expert_action_is_mapped_elsewhere_the_next_time() -> N
     the same action again; the pixels refused on this cloth are left out of the mapping,
     so the warm start tries another pixel rather than the refused one until the episode
     ends (as it did: whole episodes of 6 refusals)."""
-    obs = _synthetic_obs()
-    cfg = ValueMapConfig.compact(search="full")
-    policy = ValueMapPolicy(cfg)
-    mask = obs.truth["mask"]
-    stack = policy.build_views(obs, None, mask)
-    valid = static_valid_masks(stack.lookup(mask), stack.rotations + stack.base_angle, cfg)
+    obs, cfg, policy, stack, valid = _synthetic_views()
     k, r, c = (int(x) for x in np.argwhere(valid[1])[len(np.argwhere(valid[1])) // 2])
     same = decode_action(Selection("pick_place", k, r, c, 0.0), stack, obs, cfg)
 
