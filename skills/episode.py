@@ -136,12 +136,13 @@ class MeasureFoldParams(BaseModel):
                          "cloth (as the fold skills')")
     flipped_reference: bool = Field(True, description="a fold that lies flipped over is measured against the "
                                                       "reference fold turned over (false: its mirror only)")
-    result: str = Output("{fold}", description="{success, r_unf, r_ca, halves_gap, threshold, flipped}")
+    result: str = Output("{fold}", description="{success, r_unf, r_ca, halves_gap, threshold, halves_threshold, "
+                                                 "flipped}")
 
 
 @register("measure_fold", params=MeasureFoldParams)
 class MeasureFold(FunnelsBehaviour):
-    """Fold success: R_unf against the simulator's reference fold, under a threshold.
+    """Fold success: R_unf against the simulator's reference fold under a threshold (pants: and the halves' gap).
 
     A garment the funnel left flipped over (back side up: the reward takes it as
     canonical) folds with its layers stacked the other way round, which the mirror alone

@@ -109,7 +109,8 @@ def test_a_fold_tables_views_keep_the_true_keypoints_for_keypoint_funnelled(tmp_
     spec = importlib.util.spec_from_file_location("keypoint_funnelled", REPO / "bench" / "keypoint_funnelled.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    [(task, seen, truth, ok, category)] = list(bench.views(tmp_path))  # task 4 has no truth: the learned ones are not it
+    # Task 4 has no truth: the learned keypoints saved with it are not it.
+    [(task, seen, truth, ok, category)] = list(bench.views(tmp_path))
     assert (task, ok, category) == (3, True, "shirt") and np.array_equal(seen.depth, before.depth)
     assert {n: list(p) for n, p in truth.items()} == {"left_sleeve": [0.1, 0.05, 0.01]}
     (images / "003_funnel_truth_keypoints.json").unlink()  # a session 10 run: the folds used the truth
