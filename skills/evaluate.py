@@ -782,11 +782,12 @@ def map_jobs_after(first_fn: Any, first: dict[Any, tuple], first_kwargs: dict[st
                    kwargs: dict[str, Any], *, needs: Any, workers: int, ray_address: str | None) -> Any:
     """:func:`map_jobs` for jobs that each wait for one job of ``first`` (keyed by
     ``needs(job)``; e.g. a task's reference fold before its rows). Yields ``("first",
-    value)`` and ``("job", value)`` as they finish. On Ray, ``workers`` run at once, each
-    free one taking the earliest job that can start in the order prerequisite, its first
-    job, next prerequisite, ..., so results come from the start of a long run (left to
-    itself, Ray ran every prerequisite first: measured). Here (no workers) every
-    ``first`` job runs, then the jobs, in order (one process: its history as it was)."""
+    value)`` and ``("job", value)`` as they finish. On Ray, one job per CPU of the
+    cluster runs at once, each free CPU taking the earliest job that can start in the
+    order prerequisite, its first job, next prerequisite, ..., so results come from the
+    start of a long run (left to itself, Ray ran every prerequisite first: measured).
+    Here (no workers) every ``first`` job runs, then the jobs, in order (one process:
+    its history as it was)."""
     if workers == 0 and ray_address is None:
         for args in first.values():
             yield "first", first_fn(*args, **first_kwargs)
@@ -797,9 +798,11 @@ def map_jobs_after(first_fn: Any, first: dict[Any, tuple], first_kwargs: dict[st
     remotes = {"first": (ray.remote(num_cpus=1, max_calls=1)(first_fn), first_kwargs),
                "job": (ray.remote(num_cpus=1, max_calls=1)(fn), kwargs)}
     queue: list[tuple[str, Any, tuple]] = []
+    queued: set[Any] = set()  # keys whose prerequisite is in the queue
     for job in jobs:
         key = needs(job)
-        if key in first and not any(kind == "first" and k == key for kind, k, _ in queue):
+        if key in first and key not in queued:
+            queued.add(key)
             queue.append(("first", key, first[key]))
         queue.append(("job", key, job))
     stored: set[Any] = set()  # keys whose prerequisite finished
@@ -808,9 +811,12 @@ def map_jobs_after(first_fn: Any, first: dict[Any, tuple], first_kwargs: dict[st
         return item[0] == "first" or item[1] not in first or item[1] in stored
 
     running: dict[Any, tuple[str, Any]] = {}
+    # As many at once as the cluster has CPUs (a local Ray has ``workers``; one joined with
+    # ray_address may have many more, which map_jobs fills by submitting everything).
+    slots = max(1, int(ray.cluster_resources().get("CPU", workers)))
     try:
         while queue or running:
-            while len(running) < max(workers, 1):
+            while len(running) < slots:
                 i = next((i for i, item in enumerate(queue) if can_start(item)), None)
                 if i is None:
                     break
