@@ -112,16 +112,13 @@ def write_threshold_pictures(results: list, images: Path, threshold: float, out:
 
     inside, outside = either_side(results, threshold, measure, per_side)
 
-    def value(r) -> float:
-        return getattr(r, measure)
-
     def pair(r: object | None, side: str) -> np.ndarray:
         if r is None:
             return np.full((240, 480, 3), 255, np.uint8)
         return np.hstack([
             _tile(images / f"{r.index:03d}_reference.png", f"task {r.index}: reference fold"),
             _tile(images / f"{r.index:03d}_{r.start}_after.png",
-                  f"{r.start}: {MEASURES[measure]} {value(r):.3f} ({side})"),
+                  f"{r.start}: {MEASURES[measure]} {getattr(r, measure):.3f} ({side})"),
         ])
 
     if not inside and not outside:

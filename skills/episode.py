@@ -123,6 +123,12 @@ def fold_thresholds(garment: str, threshold: float | None = None,
     return (r_unf if threshold is None else threshold), (gap if halves_threshold is None else halves_threshold)
 
 
+def fold_succeeded(r_unf: float, gap: float, threshold: float, halves_threshold: float | None) -> bool:
+    """R_unf at or under ``threshold`` and, where there is one, the halves' gap at or under
+    ``halves_threshold`` (NaN: never)."""
+    return r_unf <= threshold and (halves_threshold is None or gap <= halves_threshold)
+
+
 class MeasureFoldParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
     target: Target = Input(Target(), description="the pose the garment was funnelled to")
@@ -201,7 +207,7 @@ class MeasureFold(FunnelsBehaviour):
         # Near zero when one half lies on the other: what tells a pants fold from a ring.
         gap = halves_gap(verts, mirror_index, scale) if mirror_index is not None else math.nan
         threshold, halves_threshold = fold_thresholds(p.garment, p.threshold, p.halves_threshold)
-        success = r_unf <= threshold and (halves_threshold is None or gap <= halves_threshold)
+        success = fold_succeeded(r_unf, gap, threshold, halves_threshold)
         self.write("result", {"success": bool(success), "r_unf": r_unf, "r_ca": r_ca, "halves_gap": gap,
                               "threshold": threshold, "halves_threshold": halves_threshold,
                               "flipped": bool(flipped)})

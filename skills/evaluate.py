@@ -854,15 +854,13 @@ def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None
     where given), the rate by R_CA (under ``threshold``), mean R_unf / R_CA, the IoU the
     fold began from, and the count. A broken episode, or one whose unfolding or fold
     failed, counts as a failure."""
-    from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD
+    from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD, fold_succeeded
 
     rejudge = threshold is not None or halves_threshold is not None
     threshold = FOLD_SUCCESS_THRESHOLD if threshold is None else threshold
 
     def judged(r: FoldResult) -> bool:
-        if not rejudge:
-            return r.success
-        return r.r_unf <= threshold and (halves_threshold is None or r.halves_gap <= halves_threshold)
+        return fold_succeeded(r.r_unf, r.halves_gap, threshold, halves_threshold) if rejudge else r.success
 
     out: dict[str, dict[str, float]] = {}
     for start in FOLD_STARTS:
