@@ -286,10 +286,12 @@ def halves_gap(vertices: ArrayLike, mirror_index: ArrayLike, scale: float) -> fl
     """How far the garment's left half lies from its right: the mean table-plane distance
     of each vertex from its mirror partner, over ``scale`` (:func:`canonical_scale`).
 
-    A lengthwise fold (the pants fold: one leg laid on the other) brings it near zero;
-    a flat garment sits near half its width, and a fold that draws one half *beside* the
-    other instead of onto it stays high however compact it is, which R_unf against the
-    reference fold does not tell apart (docs/results.md, pants).
+    A lengthwise fold (the pants fold: one leg laid on the other) brings it down (the
+    simulated pants' reference folds 0.12-0.16: the layers lie offset, not exactly
+    mirrored); a flat garment sits near half its width (0.36-0.42), and a fold that draws
+    one half *beside* the other instead of onto it stays high however compact it is
+    (0.21-0.24), which R_unf against the reference fold does not tell apart
+    (docs/results.md, pants).
 
     Raises:
         ValueError: If ``mirror_index`` does not fit the vertices, or ``scale`` is not positive.

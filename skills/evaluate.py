@@ -427,7 +427,7 @@ class FoldResult:
     success: bool = False  # by R_unf, as measure_fold decides
     r_unf: float = math.nan
     r_ca: float = math.nan
-    halves_gap: float = math.nan  # mean distance of each vertex from its mirror partner / scale (pants: ~0 folded)
+    halves_gap: float = math.nan  # mean distance of each vertex from its mirror partner / scale (pants: low folded)
     flipped: bool = False  # the fold lay flipped over, measured against the reference turned over
     iou: float = math.nan  # of the garment when the fold began
     steps: int = 0  # unfolding actions taken
