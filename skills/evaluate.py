@@ -532,12 +532,13 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         result.r_unf, result.r_ca, result.flipped = fold["r_unf"], fold["r_ca"], bool(fold.get("flipped"))
         result.halves_gap = float(fold.get("halves_gap", math.nan))
         if images:
+            after = sim.observe()  # one render for the picture and the mesh
             # The simulator's keypoints only of a view the folds started from: a funnel that
             # never converged is not a funnelled view to score a detector on.
-            save_fold_images(Path(images), result, before.rgb, sim.observe().rgb, used, before.depth,
-                         truth=before if used is not None else None)
+            save_fold_images(Path(images), result, before.rgb, after.rgb, used, before.depth,
+                             truth=before if used is not None else None)
             np.save(Path(images) / f"{index:03d}_{start}_after_vertices.npy",  # to measure it again another way
-                    np.asarray(sim.observe().truth["vertices"], dtype=np.float32))
+                    np.asarray(after.truth["vertices"], dtype=np.float32))
     except Exception as exc:  # one broken episode must not end the evaluation
         result.error = f"{type(exc).__name__}: {exc}"
     finally:
