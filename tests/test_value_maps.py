@@ -285,12 +285,47 @@ def test_act_respects_the_mask_reachability_and_refusals() -> None:
     assert pol.last_info["views_scored"] <= pol.last_info["views"]
     second = pol.act(obs, Pose2D(), refused=[first])
     assert second != first and pol.last_selection.key != sel.key
+    if type(second) is type(first):  # not the refused one's neighbour either
+        assert np.linalg.norm(grasps(second)[:, :2] - grasps(first)[:, :2], axis=1).max() >= pol.refused_radius
     third = pol.act(obs, Pose2D(), refused=[first, second])  # a refusal streak
     assert third not in (first, second)
     only_pp = pol.act(obs, Pose2D(), primitives=("pick_place",))
     assert isinstance(only_pp, PickPlace)
     with pytest.raises(ValueError, match="no valid pixel"):
         pol.act(observation(np.zeros((N, N), bool)), Pose2D())
+
+
+def grasps(action: Fling | PickPlace) -> np.ndarray:
+    """The points a refusal is judged by: a fling's two grasps, a pick&place's pick."""
+    return np.array([action.left, action.right] if isinstance(action, Fling) else [action.pick])
+
+
+def test_act_passes_over_what_the_dry_run_refuses() -> None:
+    obs = observation()
+    best = ValueMapPolicy(ValueMapConfig.compact(**FAST)).act(obs, Pose2D())
+    x = grasps(best)[:, 0]
+    side = 1.0 if x.mean() < 0 else -1.0  # feasible: only the other side of the shirt
+
+    checked: list[object] = []
+
+    def feasible(action: Fling | PickPlace) -> str | None:
+        checked.append(action)
+        return None if (side * grasps(action)[:, 0] > side * x.mean() + 0.02).all() else "out of reach"
+
+    pol = ValueMapPolicy(ValueMapConfig.compact(**FAST), max_checks=50)
+    chosen = pol.act(obs, Pose2D(), feasible=feasible)
+    assert feasible(chosen) is None and checked[0] == best
+    assert pol.last_info["passed_over"] == len(checked) - 2 >= 1  # the last check: this test's own
+    passed = checked[:-2]
+    for a, b in zip(passed, passed[1:]):  # each next one outside the last one's radius
+        if type(a) is type(b):
+            assert np.linalg.norm(grasps(a)[:, :2] - grasps(b)[:, :2], axis=1).max() >= pol.refused_radius
+
+    never: list[object] = []
+    capped = ValueMapPolicy(ValueMapConfig.compact(**FAST), max_checks=3)
+    offered = capped.act(obs, Pose2D(), feasible=lambda a: never.append(a) or "no")
+    assert never[0] == best and len(never) == 3 and capped.last_info["passed_over"] == 3
+    assert offered not in never  # then the best remaining one, unchecked
 
 
 def test_coarse_to_fine_finds_an_optimum_between_coarse_views(policy: ValueMapPolicy) -> None:
@@ -387,3 +422,7 @@ def test_policy_options_from_a_tree() -> None:
         make_policy({"value_maps": {"variant": "huge"}})
     with pytest.raises(PolicySpecError, match="resolution"):
         make_policy({"value_maps": {"variant": "compact", "resolution": 60}})
+    pol = make_policy({"value_maps": {"refused_radius": 0.08, "max_checks": 2}})
+    assert (pol.refused_radius, pol.max_checks, pol.config.variant) == (0.08, 2, "compact")
+    with pytest.raises(PolicySpecError, match="max_checks must be a number >= 0, found 'many'"):
+        make_policy({"value_maps": {"max_checks": "many"}})

@@ -607,6 +607,7 @@ def select_action(combined: np.ndarray, valid: np.ndarray, *,
                   points: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
                   reachable: Reachability | None = None,
                   exclude: set[tuple[int, int, int, int]] | frozenset = frozenset(),
+                  reject: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
                   first_chunk: int = 256) -> Selection | None:
     """Argmax of ``combined`` over the pixels ``valid`` marks and ``reachable`` accepts.
 
@@ -621,6 +622,8 @@ def select_action(combined: np.ndarray, valid: np.ndarray, *,
             candidate's two action points (needed with ``reachable``).
         reachable: ``reachable(points (M, 3)) -> (M,) bool``; None: everything reachable.
         exclude: (primitive index, view, row, col) keys never to choose (refused actions).
+        reject: ``reject(primitive index (M,), points (M, 2, 3)) -> (M,) bool``, True
+            for candidates not to choose (e.g. too near a refused action; needs ``points``).
         first_chunk: Candidates in the first chunk (each next one is 8x larger).
 
     Returns:
@@ -643,13 +646,18 @@ def select_action(combined: np.ndarray, valid: np.ndarray, *,
         ok = np.ones(len(cand), bool)
         if exclude:
             ok &= np.array([(int(a), int(b), int(d), int(e)) not in exclude for a, b, d, e in zip(p, k, r, c)])
-        if reachable is not None and ok.any():
+        if (reachable is not None or reject is not None) and ok.any():
             if points is None:
-                raise ValueError("select_action needs points= to check reachability")
+                raise ValueError("select_action needs points= to check reachability or reject")
             idx = np.flatnonzero(ok)
             pts = points(p[idx], k[idx], r[idx], c[idx])  # (M, 2, 3)
-            reach = np.asarray(reachable(pts.reshape(-1, 3)), dtype=bool).reshape(len(idx), -1).all(axis=1)
-            ok[idx] = reach
+            keep = np.ones(len(idx), bool)
+            if reject is not None:
+                keep &= ~np.asarray(reject(p[idx], pts), dtype=bool)
+            if reachable is not None and keep.any():
+                j = np.flatnonzero(keep)
+                keep[j] = np.asarray(reachable(pts[j].reshape(-1, 3)), dtype=bool).reshape(len(j), -1).all(axis=1)
+            ok[idx] = keep
         if ok.any():
             i = int(np.flatnonzero(ok)[0])
             return Selection(PRIMITIVES[int(p[i])], int(k[i]), int(r[i]), int(c[i]), float(vals[cand[i]]))
@@ -682,6 +690,29 @@ def decode_action(selection: Selection, stack: ViewStack, observation: Observati
     d /= np.linalg.norm(d)
     return Fling(left=_point(a), right=_point(b), height=config.fling_height,
                  direction=(float(d[0]), float(d[1])))
+
+
+def near_actions(actions: Sequence[Fling | PickPlace], radius: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """``reject(primitive, points)`` for :func:`select_action`: True for candidates within
+    ``radius`` (m, on the table plane) of one of ``actions`` of the same primitive; a
+    fling when both its grasps are (left to left, right to right), a pick&place when its
+    pick is (as the expert's ``refused_radius``)."""
+    flings = np.array([[a.left[:2], a.right[:2]] for a in actions if isinstance(a, Fling)]).reshape(-1, 2, 2)
+    picks = np.array([a.pick[:2] for a in actions if isinstance(a, PickPlace)]).reshape(-1, 2)
+
+    def reject(primitive: np.ndarray, points: np.ndarray) -> np.ndarray:
+        xy = np.asarray(points)[:, :, :2]
+        out = np.zeros(len(xy), bool)
+        fl, pp = primitive == PRIMITIVES.index("fling"), primitive == PRIMITIVES.index("pick_place")
+        if len(flings) and fl.any():
+            d = np.linalg.norm(xy[fl, None] - flings[None], axis=-1).max(axis=-1)  # (M, F)
+            out[fl] = (d < radius).any(axis=1)
+        if len(picks) and pp.any():
+            d = np.linalg.norm(xy[pp, None, 0] - picks[None], axis=-1)
+            out[pp] = (d < radius).any(axis=1)
+        return out
+
+    return reject
 
 
 def _point(p: np.ndarray) -> tuple[float, float, float]:
@@ -741,6 +772,12 @@ class ValueMapPolicy:
             ``funnels.robots.kinematics.DualArm.reachable``.
         device: Torch device for the network.
         seed: Initialisation seed when there is no checkpoint.
+        refused_radius: No action is offered with its grasps (a pick&place: its pick)
+            this close (m) to those of one refused on the cloth as it lies now, or passed
+            over by the dry run: the next-best pixel is usually the refused one's
+            neighbour, and was refused the same way (blow-ups, reach).
+        max_checks: Dry runs (``feasible``) spent per action before the best remaining
+            one is offered unchecked (the backend's start still checks it).
 
     Attributes:
         last_maps: Value maps of the chosen view, for logging: ``{"fling"|"pick_place":
@@ -754,8 +791,9 @@ class ValueMapPolicy:
 
     def __init__(self, config: ValueMapConfig | None = None, checkpoint: str | os.PathLike[str] | None = None,
                  *, reachable: Reachability | None = None, device: str | torch.device = "cpu",
-                 seed: int = 0) -> None:
+                 seed: int = 0, refused_radius: float = 0.05, max_checks: int = 8) -> None:
         self.device = torch.device(device)
+        self.refused_radius, self.max_checks = float(refused_radius), int(max_checks)
         if checkpoint is not None:
             loaded = load_checkpoint(checkpoint, config, map_location=self.device)
             self.config, model = loaded.config, loaded.model
@@ -777,12 +815,17 @@ class ValueMapPolicy:
         """Build from a tree's ``{value_maps: {...}}`` options.
 
         Keys: ``checkpoint``, ``variant`` ("paper", "compact", "implementation"),
-        ``device``, and any :class:`ValueMapConfig` field as an override.
+        ``device``, ``refused_radius``, ``max_checks``, and any :class:`ValueMapConfig`
+        field as an override.
         """
         from funnels.skills.policies import PolicySpecError
 
         opts = dict(options or {})
         checkpoint, device = opts.pop("checkpoint", None), opts.pop("device", "cpu")
+        acting = {k: opts.pop(k) for k in ("refused_radius", "max_checks") if k in opts}
+        for k, v in acting.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+                raise PolicySpecError(f"policy 'value_maps': {k} must be a number >= 0, found {v!r}")
         variant = opts.pop("variant", None)
         try:
             if variant is None and not opts:
@@ -794,7 +837,7 @@ class ValueMapPolicy:
                     raise PolicySpecError(f"policy 'value_maps': unknown variant '{variant}' "
                                           f"(known: {', '.join(presets)})")
                 config = presets[variant or "paper"](**opts)
-            return cls(config, checkpoint, device=device)
+            return cls(config, checkpoint, device=device, **acting)
         except ValidationError as exc:
             raise PolicySpecError(f"policy 'value_maps': {exc}") from None
         except CheckpointError as exc:
@@ -837,12 +880,13 @@ class ValueMapPolicy:
             observation: Top-down RGB-D observation.
             target: Goal pose (x, y, theta) in the table frame; None: the table centre, 0.
             primitives: Allowed primitives (``"fling"``, ``"pick_place"``).
-            refused: Actions the backend refused since the last success; those chosen by
-                this policy are not offered again.
+            refused: Actions the backend refused on the cloth as it lies now; neither
+                they nor actions within ``refused_radius`` of them are offered again.
             mask: Cloth mask; default ``observation.truth["mask"]`` in the sim, else the
                 RGB colour mask (:func:`funnels.perception.masks.cloth_mask`).
-            feasible: The backend's dry run; not used (the reachability mask already
-                keeps the argmax to pixels the arms can reach).
+            feasible: The backend's dry run, ``feasible(action) -> reason | None``: the
+                best pixels it refuses are passed over (and their neighbourhoods), up to
+                ``max_checks`` dry runs; None offers the argmax unchecked.
 
         Raises:
             ValueError: No valid pixel (no cloth in view, nothing reachable).
@@ -864,6 +908,7 @@ class ValueMapPolicy:
         valid = static_valid_masks(cloth, angles, self.config, primitives)
         t_views = time.perf_counter() - t0
         exclude = {self._issued[a] for a in refused if a in self._issued}
+        avoid = [a for a in refused if isinstance(a, (Fling, PickPlace))]
         k_all, r = len(stack), stack.resolution
         maps = np.full((k_all, 2, 2, r, r), np.nan, np.float32)
         done = np.zeros(k_all, bool)
@@ -885,7 +930,8 @@ class ValueMapPolicy:
                 if p not in primitive_ok:
                     v[i] = False
             comb = np.where(v, combine(maps, self.config.alpha).transpose(1, 0, 2, 3), -np.inf)
-            return select_action(comb, v, points=points, reachable=self.reachable, exclude=exclude)
+            return select_action(comb, v, points=points, reachable=self.reachable, exclude=exclude,
+                                 reject=near_actions(avoid, self.refused_radius) if avoid else None)
 
         if self.config.search == "full":
             run(np.arange(k_all))
@@ -903,10 +949,24 @@ class ValueMapPolicy:
                 f"{int(np.asarray(mask).sum())} px; grasps must be on the cloth, "
                 f"{self.config.border_px:g} px (at 128) from the view border and reachable")
         action = decode_action(selection, stack, observation, self.config)
+        first, passed_over = (selection, action), 0
+        while feasible is not None and passed_over < self.max_checks and feasible(action) is not None:
+            passed_over += 1
+            exclude.add(selection.key)
+            avoid.append(action)
+            nxt = best(primitives)
+            if nxt is None:
+                break
+            selection, action = nxt, decode_action(nxt, stack, observation, self.config)
+        else:
+            first = None
+        if first is not None:  # nothing passed the dry run: offer the best, the backend says why
+            selection, action = first
         self._issued[action] = selection.key
         while len(self._issued) > 32:  # a refusal streak is short (max_refusals)
             self._issued.popitem(last=False)
         self._log(selection, stack, maps, valid, done, t_views, t_net, time.perf_counter() - t0)
+        self.last_info["passed_over"] = passed_over
         return action
 
     @staticmethod
