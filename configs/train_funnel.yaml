@@ -24,5 +24,7 @@ warm_start: {episodes: 0, execute: mapped, margin_weight: 0.0}  # margin: DQfD's
 replay: {capacity: 100000, shard_size: 64, dtype: float16, min_size: 8}
 workers: 2                      # parallel sim workers on Ray; 0: in this process
 checkpoint_every: 10
+max_refusals: 3                 # refused actions in a row that end an episode
+refusal_target: null            # e.g. -1: store refused actions with this target (not the paper's)
 device: auto                    # the GPU when there is one
 seed: 0

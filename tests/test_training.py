@@ -9,6 +9,7 @@ whole file stays well under two minutes on 2 cores. Everything runs in process
 from __future__ import annotations
 
 import csv
+import math
 import shutil
 from pathlib import Path
 from types import SimpleNamespace
@@ -368,6 +369,32 @@ def test_a_warm_start_episode_runs_the_experts_recentring_drag_and_goes_on() -> 
     assert [type(a).__name__ for a in backend.started] == ["DualPickPlace", "PickPlace"]  # the drag ran as it was
     assert stats.unmapped == 1  # and taught nothing
     assert [(t.step, t.primitive, t.source) for t in stats.transitions] == [(1, 1, "expert")]
+
+
+class _RefusesFirst(_FlatClothBackend):
+    """Refuses its first action as a blow-up would (the cloth restored), then succeeds."""
+
+    def start(self, action):
+        self.started.append(action)
+        if len(self.started) == 1:
+            return SimpleNamespace(poll=lambda: MotionStatus.FAILURE, reason="PickPlace: the cloth blew up")
+        return SimpleNamespace(poll=lambda: MotionStatus.SUCCESS)
+
+
+@pytest.mark.parametrize("refusal_target", [None, -1.0])
+def test_refused_actions_are_stored_with_the_refusal_target_when_asked(refusal_target) -> None:
+    backend = _RefusesFirst()
+    policy = ValueMapPolicy(ValueMapConfig.compact(search="full"))
+    stats = training.collect_episode(backend, policy, (0.0, 0.0), steps=2, refusal_target=refusal_target)
+    assert stats.error == "" and stats.refusals == 1 and len(backend.started) == 3
+    assert [t.source for t in stats.executed] == ["greedy", "greedy"]  # two steps ran
+    refused = [t for t in stats.transitions if t.source == "refused"]
+    if refusal_target is None:
+        assert refused == []  # the paper's loop: a refusal teaches nothing
+    else:
+        assert len(refused) == 1 and refused[0].target == (-1.0, -1.0) and refused[0].step == 0
+        assert stats.transitions[0] is refused[0]  # stored where it happened
+        assert math.isfinite(stats.mean_delta_ca)  # over the executed actions only
 
 
 # ---------------------------------------------------------------------------- config

@@ -41,7 +41,7 @@ import numpy as np
 REPLAY_FORMAT = "funnels.replay"
 REPLAY_VERSION = 1
 #: Where a transition's action came from.
-SOURCES: tuple[str, ...] = ("explore", "greedy", "expert")
+SOURCES: tuple[str, ...] = ("explore", "greedy", "expert", "refused")
 _FIELDS = ("views", "primitive", "row", "col", "target", "delta_ca", "delta_unf", "episode", "step",
            "source", "view")
 
@@ -63,7 +63,8 @@ class Transition:
         delta_unf: Scaled dR_unf of the action (for curves).
         episode: Episode index (global, over the whole training run).
         step: Step within the episode.
-        source: "explore", "greedy" or "expert".
+        source: "explore", "greedy", "expert", or "refused" (an action the backend refused,
+            stored with a fixed target: ``refusal_target`` in the training config).
         view_index: Index of the view in the stack (rotation-major).
     """
 

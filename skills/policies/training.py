@@ -260,6 +260,10 @@ class TrainConfig(BaseModel):
         workers: Parallel sim workers on Ray (0: in this process, no Ray).
         checkpoint_every: Save after every this many episodes (and always at the end).
         max_refusals: Refused actions in a row that end an episode.
+        refusal_target: A refused action (a blow-up, cloth off the table, out of reach)
+            is stored as a transition with this target on both terms (scaled delta
+            rewards, e.g. -1), so the policy learns to avoid what the backend refuses;
+            None: not stored (the paper's loop has no refusals). Not counted as a step.
         reachability: Prefilter action points with the backend's arm IK (fewer refusals).
         device: "auto" (GPU when there is one), "cpu", "cuda", ...
         threads: Torch threads per process (None: torch's default).
@@ -293,6 +297,7 @@ class TrainConfig(BaseModel):
     workers: int = Field(2, ge=0)
     checkpoint_every: int = Field(10, ge=1)
     max_refusals: int = Field(3, ge=1)
+    refusal_target: float | None = None
     reachability: bool = True
     device: str = "auto"
     threads: int | None = Field(None, ge=1)
@@ -660,7 +665,8 @@ class EpisodeStats:
     Attributes:
         episode: Global episode index.
         source: "expert" (warm start) or "policy".
-        transitions: Every executed action's transition, in order.
+        transitions: Every executed action's transition, in order (with the refused
+            ones, source "refused", when the config stores them).
         refusals: Actions the backend refused.
         start_iou, final_iou: Mask IoU before the first and after the last action.
         start_r_ca, final_r_ca: R_CA (distance) before and after.
@@ -686,8 +692,14 @@ class EpisodeStats:
     unmapped: int = 0
 
     @property
+    def executed(self) -> list[Transition]:
+        """The transitions of actions that ran (not the refused ones)."""
+        return [t for t in self.transitions if t.source != "refused"]
+
+    @property
     def mean_delta_ca(self) -> float:
-        return float(np.mean([t.delta_ca for t in self.transitions])) if self.transitions else float("nan")
+        done = self.executed
+        return float(np.mean([t.delta_ca for t in done])) if done else float("nan")
 
 
 def run_motion(backend: Any, action: Action, max_polls: int = 100_000) -> tuple[bool, str]:
@@ -707,7 +719,8 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
                     expert_execute: Literal["mapped", "expert"] = "mapped", max_map_error_px: float = 6.0,
                     reachable: Callable[[np.ndarray], np.ndarray] | None = None,
                     delta_scale: float = DELTA_REWARD_SCALE, alpha: float = 0.6, tau: float = PAPER_TAU,
-                    max_refusals: int = 3, sink: list[Transition] | None = None) -> EpisodeStats:
+                    max_refusals: int = 3, refusal_target: float | None = None,
+                    sink: list[Transition] | None = None) -> EpisodeStats:
     """One training episode of ``steps`` executed actions; rewards from the sim's truth.
 
     Args:
@@ -727,6 +740,8 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
         delta_scale: Divisor of the delta rewards.
         alpha, tau: Reward parameters (alpha only changes the reported dR_CA).
         max_refusals: Refused actions in a row that end the episode.
+        refusal_target: Store each refused action chosen at a pixel with this target on
+            both terms (source "refused"); None: refusals store nothing.
         sink: Transitions are also appended here as they happen (so an interrupted
             episode's finished steps are not lost).
 
@@ -746,6 +761,17 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
     step = 0
     refused: list[Action] = []
     exclude: set[tuple[int, int, int, int]] = set()
+
+    def keep(choice: Choice, target_ca: tuple[float, float], d_ca: float, d_unf: float, source: str) -> None:
+        sel = choice.selection
+        t = Transition(view=choice.stack.views[sel.view].copy(), primitive=PRIMITIVES.index(sel.primitive),
+                       row=sel.row, col=sel.col, target=target_ca, delta_ca=d_ca, delta_unf=d_unf,
+                       episode=episode, step=step if source == "refused" else step - 1, source=source,
+                       view_index=sel.view)
+        stats.transitions.append(t)
+        if sink is not None:
+            sink.append(t)
+
     while step < steps:
         try:
             if expert is not None:
@@ -766,6 +792,8 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
             refused.append(choice.action)
             if choice.selection is not None:
                 exclude.add(choice.selection.key)
+                if refusal_target is not None:
+                    keep(choice, (refusal_target, refusal_target), 0.0, 0.0, "refused")
             if len(refused) >= max_refusals:
                 stats.error = f"step {step}: {len(refused)} actions refused in a row; last: {reason}"
                 break
@@ -784,13 +812,7 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
             stats.map_errors.append(choice.map_error)
             if expert_execute == "expert" and choice.map_error > max_map_error_px:
                 continue  # the label would sit on a pixel whose action differs too much
-        sel = choice.selection
-        t = Transition(view=choice.stack.views[sel.view].copy(), primitive=PRIMITIVES.index(sel.primitive),
-                       row=sel.row, col=sel.col, target=(d.c, d.a), delta_ca=d.ca, delta_unf=d.unf,
-                       episode=episode, step=step - 1, source=choice.source, view_index=sel.view)
-        stats.transitions.append(t)
-        if sink is not None:
-            sink.append(t)
+        keep(choice, (d.c, d.a), d.ca, d.unf, choice.source)
     stats.final_iou, stats.final_r_ca = _mask_iou(obs, target), before.r_ca
     stats.wall_s = time.perf_counter() - t0
     return stats
@@ -881,7 +903,7 @@ class Collector:
             expert=self.expert if expert else None, expert_execute=c.warm_start.execute,
             max_map_error_px=c.warm_start.max_map_error_px, reachable=self.reachable,
             delta_scale=c.delta_reward_scale, alpha=c.alpha_rewards, tau=c.tau, max_refusals=c.max_refusals,
-            sink=self.sink)
+            refusal_target=c.refusal_target, sink=self.sink)
 
     def close(self) -> None:
         self.backend.close()
@@ -1115,22 +1137,24 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
             return False
         return time_limit_s is None or time.monotonic() - start < time_limit_s
 
+    def count_steps(executed: Sequence[Transition], expert: bool) -> None:
+        counters.steps += len(executed)
+        if expert:
+            counters.expert_steps += len(executed)
+        else:
+            counters.policy_steps += len(executed)
+
     def take(stats: EpisodeStats) -> None:
         nonlocal last_loss, done_here
         if pool.local is not None:
             pool.local.sink = []  # these transitions are now the episode's, not partial
         replay.extend(stats.transitions)
-        n = len(stats.transitions)
-        counters.steps += n
-        if stats.source == "expert":
-            counters.expert_steps += n
-        else:
-            counters.policy_steps += n
+        count_steps(stats.executed, stats.source == "expert")
         counters.episodes += 1
         done_here += 1
         losses = []
         if len(replay) >= config.replay.min_size:
-            for _ in range(int(math.ceil(n * config.updates_per_step))):
+            for _ in range(int(math.ceil(len(stats.transitions) * config.updates_per_step))):
                 losses.append(learner.update(replay.sample(config.batch_size, sample_rng)))
                 counters.updates += 1
         if losses:
@@ -1189,11 +1213,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
                 # The interrupted episode's finished steps: kept, the episode not counted.
                 partial = list(pool.local.sink)
                 replay.extend(partial)
-                counters.steps += len(partial)
-                if partial[0].source == "expert":
-                    counters.expert_steps += len(partial)
-                else:
-                    counters.policy_steps += len(partial)
+                count_steps([t for t in partial if t.source != "refused"],
+                            any(t.source == "expert" for t in partial))
             for ref in in_flight:
                 try:
                     pool.ray.cancel(ref, force=True)
