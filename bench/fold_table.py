@@ -57,11 +57,13 @@ def stretch_faults(results) -> list[str]:
     return lines
 
 
-def detectors_used(results) -> str:
+def detectors_used(results, judged=None) -> str:
     """Whose keypoints the folds were planned from, counted with their successes (a chain
-    of detectors: how often each one's were used): "learned 44 (40 ok), template 2 (1 ok)"."""
+    of detectors: how often each one's were used): "learned 44 (40 ok), template 2 (1 ok)".
+    ``judged(row) -> success`` (evaluate.fold_judge) re-judges them; default the stored verdict."""
+    judged = judged or (lambda r: r.success)
     used = Counter(r.detector for r in results if r.detector)
-    ok = Counter(r.detector for r in results if r.detector and r.success)
+    ok = Counter(r.detector for r in results if r.detector and judged(r))
     return ", ".join(f"{name} {n} ({ok[name]} ok)" for name, n in used.most_common())
 
 
@@ -178,7 +180,7 @@ def main() -> None:
         faults = stretch_faults(results)
         if faults:
             print(f"rows that met the stretch limit ({len(faults)}; each fault as stretch/limit):", *faults, sep="\n")
-        used = detectors_used(results)
+        used = detectors_used(results, evaluate.fold_judge(args.threshold, args.halves_threshold))
         if used:
             print(f"folds planned from the keypoints of: {used}")
         judged = " and ".join(([f"R_unf <= {args.threshold}"] if args.threshold is not None else []) +

@@ -19,7 +19,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -847,6 +847,18 @@ def _tick_fold(bar: Any, r: FoldResult) -> None:
         print(f"funnels eval: task {r.index} ({r.start}): {r.error}", file=sys.stderr)
 
 
+def fold_judge(threshold: float | None = None, halves_threshold: float | None = None) -> Callable[[FoldResult], bool]:
+    """``judged(row) -> success``: measure_fold's stored verdict, or, given either
+    threshold, re-judged by R_unf under ``threshold`` (default the shirts') and the
+    halves' gap under ``halves_threshold`` where given."""
+    from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD, fold_succeeded
+
+    if threshold is None and halves_threshold is None:
+        return lambda r: r.success
+    r_unf_max = FOLD_SUCCESS_THRESHOLD if threshold is None else threshold
+    return lambda r: fold_succeeded(r.r_unf, r.halves_gap, r_unf_max, halves_threshold)
+
+
 def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None,
                    halves_threshold: float | None = None) -> dict[str, dict[str, float]]:
     """Per start: success rate with its standard error (by default measure_fold's own
@@ -855,14 +867,10 @@ def summarise_fold(results: Sequence[FoldResult], threshold: float | None = None
     where given), the rate by R_CA (under ``threshold``), mean R_unf / R_CA, the IoU the
     fold began from, and the count. A broken episode, or one whose unfolding or fold
     failed, counts as a failure."""
-    from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD, fold_succeeded
+    from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD
 
-    rejudge = threshold is not None or halves_threshold is not None
+    judged = fold_judge(threshold, halves_threshold)
     threshold = FOLD_SUCCESS_THRESHOLD if threshold is None else threshold
-
-    def judged(r: FoldResult) -> bool:
-        return fold_succeeded(r.r_unf, r.halves_gap, threshold, halves_threshold) if rejudge else r.success
-
     out: dict[str, dict[str, float]] = {}
     for start in FOLD_STARTS:
         rows = [r for r in results if r.start == start]

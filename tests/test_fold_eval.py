@@ -134,13 +134,20 @@ def test_the_fold_tables_summary_lists_the_rows_a_higher_stretch_limit_could_cha
 
 
 def test_the_fold_tables_summary_counts_whose_keypoints_the_folds_used(tmp_path: Path) -> None:
-    rows = [FoldResult(0, "funnel", success=True, detector="learned"), FoldResult(1, "funnel", detector="learned"),
-            FoldResult(2, "funnel", success=True, detector="template"), FoldResult(3, "funnel", fold_error="refused")]
+    from funnels.skills.evaluate import fold_judge
+
+    rows = [FoldResult(0, "funnel", success=True, r_unf=0.12, detector="learned"),
+            FoldResult(1, "funnel", r_unf=0.18, detector="learned"),
+            FoldResult(2, "funnel", success=True, r_unf=0.08, detector="template"),
+            FoldResult(3, "funnel", fold_error="refused")]
     back = read_fold_results(write_fold_results(rows, tmp_path))
     spec = importlib.util.spec_from_file_location("fold_table", REPO / "bench" / "fold_table.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     assert bench.detectors_used(back) == "learned 2 (1 ok), template 1 (1 ok)"
+    # Re-judged as --summarise --threshold re-judges the table: at 0.2, both learned folds succeed.
+    assert bench.detectors_used(back, fold_judge(0.2)) == "learned 2 (2 ok), template 1 (1 ok)"
+    assert bench.detectors_used(back, fold_judge(0.1)) == "learned 2 (0 ok), template 1 (1 ok)"
     assert bench.detectors_used(read_fold_results(write_fold_results(rows[3:], tmp_path))) == ""
 
 
