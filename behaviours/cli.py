@@ -129,6 +129,9 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--images", action="store_true", help="also write each episode's final view and the "
                                                          "simulator's keypoints on it (OUT/images)")
     e.add_argument("--config", type=Path, metavar="FILE", help=EVAL_CONFIG_HELP)
+    e.add_argument("--refling-after", metavar="N|never",
+                   help="canonicalize_align's refling_after (steps without a better IoU before a forced "
+                        "fling; default the skill's, 1); never: the policy chooses every primitive")
     e.set_defaults(func=cmd_eval_funnel)
     f = esub.add_parser("fold", help="the folding table: fold success from the crumpled start, after flings, "
                                      "after the funnel")
@@ -393,7 +396,8 @@ def cmd_eval_funnel(args: argparse.Namespace) -> int:
                                            ray_address=args.ray_address, out=out, resume=args.resume,
                                            policy=policy_spec(args.policy), primitives=args.primitives,
                                            steps=args.steps, backend=backend,
-                                           images=str((out / "images").resolve()) if args.images else None)
+                                           images=str((out / "images").resolve()) if args.images else None,
+                                           **refling_option(args.refling_after))
     except ValueError as exc:  # --resume on a folder of another run, --only past the file's end
         raise BadInput(str(exc)) from None
     summary = evaluate.summarise(results)
@@ -406,6 +410,18 @@ def cmd_eval_funnel(args: argparse.Namespace) -> int:
           f"--steps {args.steps}: the ended column says why), "
           f"{time.monotonic() - start:.0f} s wall; results in {csv_path.parent}")
     return EXIT_FAILURE if len(failed) == len(results) else EXIT_SUCCESS
+
+
+def refling_option(text: str | None) -> dict[str, Any]:
+    """``--refling-after N|never`` as run_funnel_episode's keyword; nothing when not given,
+    so the runs stored before the option existed still resume."""
+    if text is None:
+        return {}
+    if text == "never":
+        return {"refling_after": None}
+    if not text.isdigit() or int(text) < 1:
+        raise BadInput(f"--refling-after: expected a whole number of steps >= 1 or 'never', got {text!r}")
+    return {"refling_after": int(text)}
 
 
 def fold_starts(text: str) -> list[str]:

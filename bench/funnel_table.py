@@ -31,7 +31,7 @@ import sys
 import time
 from pathlib import Path
 
-from funnels.behaviours.cli import policy_arg, policy_spec
+from funnels.behaviours.cli import BadInput, policy_arg, policy_spec, refling_option
 from funnels.skills import evaluate
 
 PRIMITIVES = ("both", "fling", "pick_place")
@@ -91,11 +91,18 @@ def main() -> None:
                         help="one folder per row; a run goes on with the episodes already there")
     parser.add_argument("--images", type=Path, default=Path("runs/funnel_table_images"),
                         help="each episode's final view and true keypoints, one folder per row")
+    parser.add_argument("--refling-after", metavar="N|never",
+                        help="canonicalize_align's refling_after (default the skill's); rows get its suffix")
     parser.add_argument("--set-aside-stale", action="store_true",
                         help="move an unfinished row of another code version to <row>.stale-<code> and "
                              "run it again (without this, the table stops there and says so)")
     args = parser.parse_args()
     args.tasks_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        refling = refling_option(args.refling_after)
+    except BadInput as exc:
+        sys.exit(f"funnel_table: {exc}")
+    refling_suffix = "" if args.refling_after is None else f" refling-{args.refling_after}"
 
     rows: list[tuple[str, dict]] = []
     start = time.monotonic()
@@ -111,11 +118,11 @@ def main() -> None:
     runs += [(c, "hard", "both") for c in args.categories.split(",") if c and (c != "shirt" or not shirt_hard_done)]
     for category, kind, primitives in runs:
         tasks = task_file(args.tasks_dir, category, kind, args.n, args.seed)
-        label = f"{category} {kind} {primitives}{policy_suffix(args.policy)}"
+        label = f"{category} {kind} {primitives}{policy_suffix(args.policy)}{refling_suffix}"
         folder = label.replace(" ", "_")
         print(f"row {label}: {args.n} tasks, {args.steps} steps", flush=True)
         settings = dict(workers=args.workers, policy=policy_spec(args.policy), primitives=primitives, steps=args.steps,
-                        backend={"category": category}, resume=True, images=str(args.images / folder))
+                        backend={"category": category}, resume=True, images=str(args.images / folder), **refling)
         try:
             try:
                 results = evaluate.evaluate_funnel(tasks, out=args.out / folder, **settings)

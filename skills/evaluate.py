@@ -19,7 +19,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Literal, Sequence
 
 import numpy as np
 
@@ -37,7 +37,7 @@ root:
         max_steps: {steps}
         policy: {policy}
         primitives: {primitives}
-        metrics: "{{funnel}}"
+        metrics: "{{funnel}}"{skill}
 """
 
 
@@ -58,10 +58,12 @@ class EpisodeResult:
 
 def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primitives: str = "both",
                        steps: int = 10, backend: dict[str, Any] | None = None, stop_iou: float | None = None,
-                       target: dict[str, float] | None = None, images: str | None = None) -> EpisodeResult:
+                       target: dict[str, float] | None = None, images: str | None = None,
+                       refling_after: int | None | Literal["skill"] = "skill") -> EpisodeResult:
     """One funnel episode on task ``index`` of ``tasks``, in this process. ``images``: a
     folder for the final view (RGB, depth) and the simulator's keypoints on it, so a
-    keypoint detector can be measured on funnelled garments afterwards (bench/keypoint_funnelled.py)."""
+    keypoint detector can be measured on funnelled garments afterwards (bench/keypoint_funnelled.py).
+    ``refling_after``: canonicalize_align's (None: never force a fling); "skill": its default."""
     import py_trees
 
     from funnels.behaviours import runner
@@ -70,8 +72,9 @@ def run_funnel_episode(tasks: str, index: int, *, policy: Any = "expert", primit
 
     target = target or {"x": 0.0, "y": 0.0, "theta": 0.0}
     until = json.dumps({"iou": stop_iou}) if stop_iou is not None else "{iou: null}"
+    skill = "" if refling_after == "skill" else f"\n        refling_after: {json.dumps(refling_after)}"
     text = FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, until=until, steps=steps,
-                              policy=json.dumps(policy), primitives=primitives)
+                              policy=json.dumps(policy), primitives=primitives, skill=skill)
     start = time.monotonic()
     built = tree_from_text(text, "episode")
     sim = make_backend("sim", backend or {})
@@ -485,7 +488,7 @@ def run_fold_episode(tasks: str, index: int, start: str, *, policy: Any = "exper
         "unfold": funnel_keypoints_text(tasks, index, target=target, until=until, steps=steps, policy=policy,
                                         detector=detector, attempts=funnel_attempts) if funnel_row else
         FUNNEL_TREE.format(target=json.dumps(target), tasks=tasks, index=index, steps=fling_steps,
-                           until=until, policy=json.dumps(policy), primitives="fling"),
+                           until=until, policy=json.dumps(policy), primitives="fling", skill=""),
         "measure": MEASURE_TREE.format(target=json.dumps(target), category=category),
     }
     fold_text = fold_tree_text(category, "" if funnel_row else detect_step(detector, 4))

@@ -11,6 +11,7 @@ from typing import Callable
 import numpy as np
 import py_trees
 import pytest
+import yaml
 
 from funnels.behaviours import runner
 from funnels.behaviours.loader import load_tree
@@ -313,6 +314,37 @@ def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path:
     assert ran == [] and [r.final()["iou"] for r in kept] == pytest.approx([0.6, 0.7, 0.8])
     with pytest.raises(ValueError, match="3 episodes of an unfinished run at another code version"):
         evaluate.read_results(out, evaluate.run_key(tasks, {"steps": 10}), finished={0, 1, 2, 3})
+
+
+def test_eval_funnel_refling_after_reaches_the_skill_and_a_bad_one_is_one_line(tmp_path: Path, monkeypatch,
+                                                                               capsys) -> None:
+    """`--refling-after never` lets a learned policy choose every primitive (the skill's
+    default forces a fling after a step without a better IoU); it is part of the run's key."""
+    from funnels.behaviours import cli
+    from funnels.skills import evaluate
+
+    text = evaluate.FUNNEL_TREE.format(target="{}", tasks="t.npz", index=0, until="{iou: null}", steps=3,
+                                       policy='"expert"', primitives="both", skill="\n        refling_after: null")
+    node = yaml.safe_load(text)["root"]["sequence"][1]["canonicalize_align"]
+    assert node["refling_after"] is None and node["max_steps"] == 3
+    evaluate.tree_from_text(text, "episode")  # validates
+    tasks = str(stand_in_tasks(tmp_path / "tasks.npz", 2))
+    seen: list[dict] = []
+
+    def episode(path: str, index: int, **settings) -> evaluate.EpisodeResult:
+        seen.append(settings)
+        return evaluate.EpisodeResult(index, [{"iou": 0.5}], 1.0)
+
+    monkeypatch.setattr(evaluate, "run_funnel_episode", episode)
+    assert cli.main(["eval", "funnel", "--tasks", tasks, "--workers", "0", "--refling-after", "never",
+                     "--out", str(tmp_path / "never")]) == 0
+    assert cli.main(["eval", "funnel", "--tasks", tasks, "--workers", "0", "--out", str(tmp_path / "skill")]) == 0
+    assert [s.get("refling_after", "absent") for s in seen] == [None, None, "absent", "absent"]
+    never = json.loads((tmp_path / "never" / "episodes.json").read_text())["run"]["episode"]
+    assert never["refling_after"] is None  # another run than the default's
+    capsys.readouterr()
+    assert cli.main(["eval", "funnel", "--tasks", tasks, "--refling-after", "0"]) == 2
+    assert "--refling-after: expected a whole number of steps >= 1 or 'never', got '0'" in capsys.readouterr().err
 
 
 def test_an_evaluation_can_run_chosen_tasks_again(tmp_path: Path, monkeypatch, capsys) -> None:
