@@ -1,0 +1,30 @@
+# Training config of skills/checkpoints/funnel_shirt.pt, a CPU-sized shirt funnel policy.
+# Trained with:  funnels train funnel --config skills/checkpoints/funnel_shirt.yaml --out runs/funnel_shirt
+# (session 34: 69 of its 75 episodes, see README "The learned policy"; about an hour with
+# 2 workers on 2 cores). Where it departs from the paper's values (configs/train_funnel.yaml),
+# the comment says why: this run has about an hour of CPU, the paper 12,500 episodes on
+# 4 GPUs for 2 days.
+category: shirt
+policy: {variant: compact}      # 0.8 M parameters, 96 views of 64 px (the paper-size net is a GPU net)
+episodes: 125
+steps_per_episode: 5            # paper 8: the first flings carry most of the reward on hard tasks
+kind: hard                      # the evaluation is on hard shirts
+lr: 0.001                       # the public implementation's (paper 1e-4): only about 1,300 updates
+loss: smooth_l1                 # the public implementation's; robust to the rare large negative delta
+batch_size: 16
+updates_per_step: 6             # data is what is expensive here, updates are cheap
+exploration:                    # paper: start 1, half-lives 5000 / 2500 actions (unused here: every
+  start: 0.5                    # episode is a demonstration)
+  half_life_primitive: 150
+  half_life_params: 75
+  minimum: 0.1
+warm_start:                     # every episode acted by the sim expert, mapped to the nearest policy pixel:
+  episodes: 105                 # a few hundred actions teach more as demonstrations than as exploration
+  margin_weight: 1.0            # DQfD's large-margin loss: the expert's pixel must beat the rest of its view
+replay: {min_size: 16}
+workers: 2                      # parallel sim workers on Ray (2 cores here)
+checkpoint_every: 2
+max_refusals: 6                 # random flings near +-90 deg are often out of reach: try others
+threads: 1
+seed: 0
+refusal_target: -2.0            # a refused action (blow-up, reach) stored at about the 10th percentile of the deltas
