@@ -316,6 +316,21 @@ def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path:
         evaluate.read_results(out, evaluate.run_key(tasks, {"steps": 10}), finished={0, 1, 2, 3})
 
 
+def stub_funnel_episodes(monkeypatch) -> list[tuple[int, dict]]:
+    """Stand-in episodes for `funnels eval funnel` (no physics): each records its task
+    index and settings here."""
+    from funnels.skills import evaluate
+
+    calls: list[tuple[int, dict]] = []
+
+    def episode(path: str, index: int, **settings) -> evaluate.EpisodeResult:
+        calls.append((index, settings))
+        return evaluate.EpisodeResult(index, [{"iou": 0.5}], 1.0)
+
+    monkeypatch.setattr(evaluate, "run_funnel_episode", episode)
+    return calls
+
+
 def test_eval_funnel_refling_after_reaches_the_skill_and_a_bad_one_is_one_line(tmp_path: Path, monkeypatch,
                                                                                capsys) -> None:
     """`--refling-after never` lets a learned policy choose every primitive (the skill's
@@ -329,17 +344,11 @@ def test_eval_funnel_refling_after_reaches_the_skill_and_a_bad_one_is_one_line(t
     assert node["refling_after"] is None and node["max_steps"] == 3
     evaluate.tree_from_text(text, "episode")  # validates
     tasks = str(stand_in_tasks(tmp_path / "tasks.npz", 2))
-    seen: list[dict] = []
-
-    def episode(path: str, index: int, **settings) -> evaluate.EpisodeResult:
-        seen.append(settings)
-        return evaluate.EpisodeResult(index, [{"iou": 0.5}], 1.0)
-
-    monkeypatch.setattr(evaluate, "run_funnel_episode", episode)
+    calls = stub_funnel_episodes(monkeypatch)
     assert cli.main(["eval", "funnel", "--tasks", tasks, "--workers", "0", "--refling-after", "never",
                      "--out", str(tmp_path / "never")]) == 0
     assert cli.main(["eval", "funnel", "--tasks", tasks, "--workers", "0", "--out", str(tmp_path / "skill")]) == 0
-    assert [s.get("refling_after", "absent") for s in seen] == [None, None, "absent", "absent"]
+    assert [s.get("refling_after", "absent") for _, s in calls] == [None, None, "absent", "absent"]
     never = json.loads((tmp_path / "never" / "episodes.json").read_text())["run"]["episode"]
     assert never["refling_after"] is None  # another run than the default's
     capsys.readouterr()
@@ -351,24 +360,17 @@ def test_an_evaluation_can_run_chosen_tasks_again(tmp_path: Path, monkeypatch, c
     """`funnels eval funnel|fold --only 2,0`: those tasks only (a task that went wrong in a
     table, run again alone); an index the file does not hold is bad input, before anything runs."""
     from funnels.behaviours import cli
-    from funnels.skills import evaluate
 
     tasks = str(stand_in_tasks(tmp_path / "tasks.npz", 3))
-    ran: list[int] = []
-
-    def episode(path: str, index: int, **settings) -> evaluate.EpisodeResult:
-        ran.append(index)
-        return evaluate.EpisodeResult(index, [{"iou": 0.5}], 1.0)
-
-    monkeypatch.setattr(evaluate, "run_funnel_episode", episode)
+    calls = stub_funnel_episodes(monkeypatch)
     assert cli.main(["eval", "funnel", "--tasks", tasks, "--only", "2,0", "--workers", "0",
                      "--out", str(tmp_path / "out")]) == 0
-    assert ran == [0, 2]
+    assert [i for i, _ in calls] == [0, 2]
     assert [r["task"] for r in csv.DictReader((tmp_path / "out" / "episodes.csv").open())] == ["0", "0", "2", "2"]
     # Into the same folder with --resume: the others stay in it.
     assert cli.main(["eval", "funnel", "--tasks", tasks, "--only", "1", "--workers", "0", "--resume",
                      "--out", str(tmp_path / "out")]) == 0
-    assert ran == [0, 2, 1]
+    assert [i for i, _ in calls] == [0, 2, 1]
     assert [r["task"] for r in csv.DictReader((tmp_path / "out" / "episodes.csv").open())][::2] == ["0", "1", "2"]
     capsys.readouterr()
     for command in ("funnel", "fold"):
@@ -378,7 +380,7 @@ def test_an_evaluation_can_run_chosen_tasks_again(tmp_path: Path, monkeypatch, c
         with pytest.raises(SystemExit):
             cli.main(["eval", command, "--tasks", tasks, "--only", "one"])
         assert "--only: expected comma-separated task indices (e.g. 5,7,9), got 'one'" in capsys.readouterr().err
-    assert ran == [0, 2, 1]  # nothing more ran
+    assert [i for i, _ in calls] == [0, 2, 1]  # nothing more ran
 
 
 def funnel_table_on_two_stand_ins(tmp_path: Path, out: Path, monkeypatch) -> Callable[..., None]:
