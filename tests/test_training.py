@@ -397,6 +397,19 @@ def test_refused_actions_are_stored_with_the_refusal_target_when_asked(refusal_t
         assert math.isfinite(stats.mean_delta_ca)  # over the executed actions only
 
 
+@pytest.mark.parametrize("max_map_error_px, stored", [(1e-6, []), (1e6, ["refused", "expert"])])
+def test_a_refused_expert_action_is_stored_only_where_its_pixel_stands_for_it(max_map_error_px, stored) -> None:
+    """With ``execute: expert`` the expert's own action runs; a refusal, like a delta, is
+    put on its nearest pixel only within ``max_map_error_px``."""
+    backend = _RefusesFirst()
+    expert = _DragThenPickPlace()
+    expert.calls = 1  # its pick&places only
+    policy = ValueMapPolicy(ValueMapConfig.compact(search="full"))
+    stats = training.collect_episode(backend, policy, (0.0, 0.0), steps=1, expert=expert, expert_execute="expert",
+                                     max_map_error_px=max_map_error_px, refusal_target=-1.0)
+    assert stats.refusals == 1 and [t.source for t in stats.transitions] == stored
+
+
 # ---------------------------------------------------------------------------- config
 def test_config_file_holds_the_paper_defaults() -> None:
     cfg = load_train_config(ROOT / "configs" / "train_funnel.yaml")

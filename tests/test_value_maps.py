@@ -424,5 +424,7 @@ def test_policy_options_from_a_tree() -> None:
         make_policy({"value_maps": {"variant": "compact", "resolution": 60}})
     pol = make_policy({"value_maps": {"refused_radius": 0.08, "max_checks": 2}})
     assert (pol.refused_radius, pol.max_checks, pol.config.variant) == (0.08, 2, "compact")
-    with pytest.raises(PolicySpecError, match="max_checks must be a number >= 0, found 'many'"):
-        make_policy({"value_maps": {"max_checks": "many"}})
+    with pytest.raises(PolicySpecError, match="max_checks must be a whole number >= 0, found 2.5"):
+        make_policy({"value_maps": {"max_checks": 2.5}})
+    with pytest.raises(PolicySpecError, match="refused_radius must be a number >= 0, found 'far'"):
+        make_policy({"value_maps": {"refused_radius": "far"}})

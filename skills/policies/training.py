@@ -762,6 +762,11 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
     refused: list[Action] = []
     exclude: set[tuple[int, int, int, int]] = set()
 
+    def pixel_ran(choice: Choice) -> bool:
+        """Whether the chosen pixel stands for the action that ran (the expert's own
+        action, with ``execute: expert``, only when it maps within ``max_map_error_px``)."""
+        return not (choice.source == "expert" and expert_execute == "expert" and choice.map_error > max_map_error_px)
+
     def keep(choice: Choice, target_ca: tuple[float, float], d_ca: float, d_unf: float, source: str) -> None:
         sel = choice.selection
         t = Transition(view=choice.stack.views[sel.view].copy(), primitive=PRIMITIVES.index(sel.primitive),
@@ -792,7 +797,7 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
             refused.append(choice.action)
             if choice.selection is not None:
                 exclude.add(choice.selection.key)
-                if refusal_target is not None:
+                if refusal_target is not None and pixel_ran(choice):
                     keep(choice, (refusal_target, refusal_target), 0.0, 0.0, "refused")
             if len(refused) >= max_refusals:
                 stats.error = f"step {step}: {len(refused)} actions refused in a row; last: {reason}"
@@ -810,8 +815,8 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
             continue
         if choice.source == "expert":
             stats.map_errors.append(choice.map_error)
-            if expert_execute == "expert" and choice.map_error > max_map_error_px:
-                continue  # the label would sit on a pixel whose action differs too much
+        if not pixel_ran(choice):
+            continue  # the label would sit on a pixel whose action differs too much
         keep(choice, (d.c, d.a), d.ca, d.unf, choice.source)
     stats.final_iou, stats.final_r_ca = _mask_iou(obs, target), before.r_ca
     stats.wall_s = time.perf_counter() - t0

@@ -824,8 +824,10 @@ class ValueMapPolicy:
         checkpoint, device = opts.pop("checkpoint", None), opts.pop("device", "cpu")
         acting = {k: opts.pop(k) for k in ("refused_radius", "max_checks") if k in opts}
         for k, v in acting.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
-                raise PolicySpecError(f"policy 'value_maps': {k} must be a number >= 0, found {v!r}")
+            kinds = (int,) if k == "max_checks" else (int, float)
+            if isinstance(v, bool) or not isinstance(v, kinds) or v < 0:
+                what = "a whole number" if k == "max_checks" else "a number"
+                raise PolicySpecError(f"policy 'value_maps': {k} must be {what} >= 0, found {v!r}")
         variant = opts.pop("variant", None)
         try:
             if variant is None and not opts:
