@@ -658,6 +658,11 @@ def _mask_iou(obs: Observation, target: Pose2D) -> float:
     return float(iou(np.asarray(truth["mask"], bool), goal))
 
 
+def executed(transitions: Sequence[Transition]) -> list[Transition]:
+    """The transitions of actions that ran: all but the refused ones (``refusal_target``)."""
+    return [t for t in transitions if t.source != "refused"]
+
+
 @dataclass
 class EpisodeStats:
     """What one training episode produced.
@@ -694,7 +699,7 @@ class EpisodeStats:
     @property
     def executed(self) -> list[Transition]:
         """The transitions of actions that ran (not the refused ones)."""
-        return [t for t in self.transitions if t.source != "refused"]
+        return executed(self.transitions)
 
     @property
     def mean_delta_ca(self) -> float:
@@ -767,12 +772,12 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
         action, with ``execute: expert``, only when it maps within ``max_map_error_px``)."""
         return not (choice.source == "expert" and expert_execute == "expert" and choice.map_error > max_map_error_px)
 
-    def keep(choice: Choice, target_ca: tuple[float, float], d_ca: float, d_unf: float, source: str) -> None:
+    def keep(choice: Choice, at_step: int, target_ca: tuple[float, float], d_ca: float, d_unf: float,
+             source: str) -> None:
         sel = choice.selection
         t = Transition(view=choice.stack.views[sel.view].copy(), primitive=PRIMITIVES.index(sel.primitive),
                        row=sel.row, col=sel.col, target=target_ca, delta_ca=d_ca, delta_unf=d_unf,
-                       episode=episode, step=step if source == "refused" else step - 1, source=source,
-                       view_index=sel.view)
+                       episode=episode, step=at_step, source=source, view_index=sel.view)
         stats.transitions.append(t)
         if sink is not None:
             sink.append(t)
@@ -798,7 +803,7 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
             if choice.selection is not None:
                 exclude.add(choice.selection.key)
                 if refusal_target is not None and pixel_ran(choice):
-                    keep(choice, (refusal_target, refusal_target), 0.0, 0.0, "refused")
+                    keep(choice, step, (refusal_target, refusal_target), 0.0, 0.0, "refused")
             if len(refused) >= max_refusals:
                 stats.error = f"step {step}: {len(refused)} actions refused in a row; last: {reason}"
                 break
@@ -817,7 +822,7 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
             stats.map_errors.append(choice.map_error)
         if not pixel_ran(choice):
             continue  # the label would sit on a pixel whose action differs too much
-        keep(choice, (d.c, d.a), d.ca, d.unf, choice.source)
+        keep(choice, step - 1, (d.c, d.a), d.ca, d.unf, choice.source)
     stats.final_iou, stats.final_r_ca = _mask_iou(obs, target), before.r_ca
     stats.wall_s = time.perf_counter() - t0
     return stats
@@ -1142,12 +1147,12 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
             return False
         return time_limit_s is None or time.monotonic() - start < time_limit_s
 
-    def count_steps(executed: Sequence[Transition], expert: bool) -> None:
-        counters.steps += len(executed)
+    def count_steps(ran: Sequence[Transition], expert: bool) -> None:
+        counters.steps += len(ran)
         if expert:
-            counters.expert_steps += len(executed)
+            counters.expert_steps += len(ran)
         else:
-            counters.policy_steps += len(executed)
+            counters.policy_steps += len(ran)
 
     def take(stats: EpisodeStats) -> None:
         nonlocal last_loss, done_here
@@ -1218,8 +1223,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
                 # The interrupted episode's finished steps: kept, the episode not counted.
                 partial = list(pool.local.sink)
                 replay.extend(partial)
-                count_steps([t for t in partial if t.source != "refused"],
-                            any(t.source == "expert" for t in partial))
+                count_steps(executed(partial), any(t.source == "expert" for t in partial))
             for ref in in_flight:
                 try:
                     pool.ray.cancel(ref, force=True)

@@ -957,13 +957,10 @@ class ValueMapPolicy:
             exclude.add(selection.key)
             avoid.append(action)
             nxt = best(primitives)
-            if nxt is None:
+            if nxt is None:  # nothing passed the dry run: offer the best, the backend says why
+                selection, action = first
                 break
             selection, action = nxt, decode_action(nxt, stack, observation, self.config)
-        else:
-            first = None
-        if first is not None:  # nothing passed the dry run: offer the best, the backend says why
-            selection, action = first
         self._issued[action] = selection.key
         while len(self._issued) > 32:  # a refusal streak is short (max_refusals)
             self._issued.popitem(last=False)
