@@ -188,6 +188,28 @@ def unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+@pytest.mark.parametrize("target", [None, Pose2D(0.04, -0.03, 0.6)])
+def test_aligned_flings_land_at_the_target_whatever_the_view(policy: ValueMapPolicy, target: Pose2D | None) -> None:
+    """fling_place: target (the paper's Aligned-Fling): the grasps are the pixel's, the
+    swing is towards the goal garment's top and the release lies offset behind the target,
+    in every view; pick&places decode as before."""
+    obs = observation()
+    grasped = policy.config
+    aligned = grasped.model_copy(update={"fling_place": "target", "fling_place_offset": 0.12})
+    stack = policy.build_views(obs, target, obs.truth["mask"])
+    pose = target or Pose2D()
+    top = np.array([-math.sin(pose.theta), math.cos(pose.theta)])
+    for k in range(len(stack)):
+        sel = Selection("fling", k, 30, 29, 0.0)
+        a, g = decode_action(sel, stack, obs, aligned, target), decode_action(sel, stack, obs, grasped, target)
+        assert (a.left, a.right, a.height) == (g.left, g.right, g.height)
+        assert g.place is None
+        np.testing.assert_allclose(a.direction, top, atol=1e-12)
+        np.testing.assert_allclose(a.place, np.array([pose.x, pose.y]) - 0.12 * top, atol=1e-12)
+        pp = Selection("pick_place", k, 30, 29, 0.0)
+        assert decode_action(pp, stack, obs, aligned, target) == decode_action(pp, stack, obs, grasped, target)
+
+
 def test_depth_holes_fall_back_to_the_table_plane(policy: ValueMapPolicy) -> None:
     obs = observation()
     obs.depth[:] = 0.0  # a sensor that returned nothing

@@ -503,7 +503,7 @@ def choose_action(policy: ValueMapPolicy, obs: Observation, target: Pose2D, epsi
             sel = pick(comb, prims)
         if sel is not None:
             source = "explore" if (explore_a or explore_p) else "greedy"
-            return Choice(decode_action(sel, stack, obs, cfg), sel, stack, source)
+            return Choice(decode_action(sel, stack, obs, cfg, target), sel, stack, source)
     raise ValueError("no valid, reachable pixel left for any primitive")
 
 
@@ -631,7 +631,7 @@ def expert_choice(expert: Any, policy: ValueMapPolicy, obs: Observation, target:
         valid[p, k, row, col] = False
     for _ in range(MAP_FEASIBLE_TRIES if execute == "mapped" and feasible is not None else 1):
         sel, err = nearest_selection(action, stack, obs, cfg, valid)
-        run = decode_action(sel, stack, obs, cfg) if execute == "mapped" else action
+        run = decode_action(sel, stack, obs, cfg, target) if execute == "mapped" else action
         if feasible is None or execute != "mapped" or feasible(run) is None:
             break
         valid[sel.key] = False  # the last one left is run and refused, with its reason

@@ -21,7 +21,15 @@ maps (pose-invariant) are unaffected. The positional grid is in this goal frame.
   side of the view's *up* (towards row 0): the cloth is swung towards, and laid down
   along, the view's top. With the sim's top-down camera (image up = table +y) a view at
   total angle ``a`` (its rotation plus the target's heading, degrees) grasps along
-  ``(cos a, -sin a)`` and flings along ``(sin a, cos a)``.
+  ``(cos a, -sin a)`` and flings along ``(sin a, cos a)``. The grasp line's midpoint is
+  released where it was grasped (``fling_place: grasped``, FlingBot's).
+* With ``fling_place: target`` the fling is the paper's Aligned-Fling ("the fling's
+  location and direction follow the target alignment"): whatever the view, it swings
+  towards the target garment's top and the grasp line is released
+  ``fling_place_offset`` m behind the target position, so the view's rotation and zoom
+  only choose which two points are grasped. A grasp where the cloth was lies anywhere
+  on the table, and an expert's flings mapped so landed 0.3-0.4 IoU below the
+  expert's own (``bench/mapped_expert.py``).
   REFERENCE.md words the grasp as (row +- 16, col); the brief for this module puts the
   grasp line along the row so that "up" is the fling direction, and that is what is done.
 * Pick&place at (row, col): pick there, place at (row, col + 10), "10 px further along
@@ -112,6 +120,11 @@ class ValueMapConfig(BaseModel):
         place_offset_px: Pick&place (d_row, d_col) from pick to place, at 128 px.
         border_px: Minimum distance of a chosen pixel from the view border, at 128 px.
         fling_rotation_limit: Largest |total view angle| (deg) a fling may use; None: any.
+        fling_place: Where a fling lays the cloth: "grasped" (released where it was
+            grasped, swung towards the view's up) or "target" (the paper's Aligned-Fling:
+            swung towards the target's top, released ``fling_place_offset`` behind it).
+        fling_place_offset: With "target": metres from the target position, against the
+            swing, at which the grasp line's midpoint is released.
         fling_height: Fling lift height handed to the backend, metres.
         pick_place_lift: Pick&place lift height, metres.
         batch_size: Views per network call (bounds memory, not results).
@@ -137,6 +150,8 @@ class ValueMapConfig(BaseModel):
     place_offset_px: tuple[float, float] = (0.0, 10.0)
     border_px: float = Field(16.0, ge=0)
     fling_rotation_limit: float | None = Field(90.0, ge=0.0)
+    fling_place: Literal["grasped", "target"] = "grasped"
+    fling_place_offset: float = 0.1
     fling_height: float = 0.7
     pick_place_lift: float = 0.25
     batch_size: int = Field(32, ge=1)
@@ -666,18 +681,25 @@ def select_action(combined: np.ndarray, valid: np.ndarray, *,
 
 
 def decode_action(selection: Selection, stack: ViewStack, observation: Observation,
-                  config: ValueMapConfig) -> Fling | PickPlace:
+                  config: ValueMapConfig, target: Pose2D | Sequence[float] | None = None) -> Fling | PickPlace:
     """Turn a chosen pixel into a table-frame :class:`Fling` or :class:`PickPlace`.
 
     See the module docstring for the pixel offsets and the fling direction convention.
-    The fling's ``width`` and ``place`` stay None: the backend stretches until taut and
-    releases where it grasped, as in the paper.
+    The fling's ``width`` stays None (the backend's spread); its ``place`` is None
+    (released where grasped) unless ``config.fling_place`` is "target", which lays it
+    at ``target`` (the goal pose; None: the table centre, heading 0).
     """
     p = PRIMITIVES.index(selection.primitive)
     vrc = action_view_pixels(np.array([p]), np.array([selection.row]), np.array([selection.col]), config)[0]
     a, b = lift_view_pixels(stack, np.array([selection.view] * 2), vrc, observation)
     if selection.primitive == "pick_place":
         return PickPlace(pick=_point(a), place=_point(b), lift=config.pick_place_lift)
+    if config.fling_place == "target":
+        pose = Pose2D() if target is None else (target if isinstance(target, Pose2D) else Pose2D(*target))
+        top = np.array([-math.sin(pose.theta), math.cos(pose.theta)])  # the goal garment's top
+        place = np.array([pose.x, pose.y]) - top * config.fling_place_offset
+        return Fling(left=_point(a), right=_point(b), height=config.fling_height,
+                     direction=(float(top[0]), float(top[1])), place=(float(place[0]), float(place[1])))
     # Direction: the view's up at the grasp midpoint, on the table plane, made exactly
     # perpendicular to the grasp line (a tilted camera would skew it otherwise).
     mid = stack.view_to_image(selection.view, [[selection.row, selection.col]])
@@ -950,7 +972,7 @@ class ValueMapPolicy:
                 f"no valid pixel for {', '.join(primitives)}: the cloth mask covers "
                 f"{int(np.asarray(mask).sum())} px; grasps must be on the cloth, "
                 f"{self.config.border_px:g} px (at 128) from the view border and reachable")
-        action = decode_action(selection, stack, observation, self.config)
+        action = decode_action(selection, stack, observation, self.config, target)
         first, passed_over = (selection, action), 0
         while feasible is not None and passed_over < self.max_checks and feasible(action) is not None:
             passed_over += 1
@@ -960,7 +982,7 @@ class ValueMapPolicy:
             if nxt is None:  # nothing passed the dry run: offer the best, the backend says why
                 selection, action = first
                 break
-            selection, action = nxt, decode_action(nxt, stack, observation, self.config)
+            selection, action = nxt, decode_action(nxt, stack, observation, self.config, target)
         self._issued[action] = selection.key
         while len(self._issued) > 32:  # a refusal streak is short (max_refusals)
             self._issued.popitem(last=False)
