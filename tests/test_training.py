@@ -21,7 +21,7 @@ import torch
 
 from funnels.behaviours.errors import TreeError
 from funnels.perception.views import ViewSpec
-from funnels.robots.base import DualPickPlace, Fling, MotionStatus, Observation, PickPlace
+from funnels.robots.base import DualPickPlace, Fling, MotionStatus, Observation, PickPlace, Pose2D
 from funnels.robots.sim.camera import CameraConfig, make_camera
 from funnels.skills.policies import training
 from funnels.skills.policies.replay import ReplayBuffer, ReplayError, Transition
@@ -279,6 +279,23 @@ def test_expert_actions_map_back_to_the_pixel_that_decodes_to_them(primitive: st
         pts = lambda a: np.array([a.left, a.right] if p == 0 else [a.pick, a.place])[:, :2]  # noqa: E731
         d = np.abs(np.sort(pts(again), axis=0) - np.sort(pts(action), axis=0)).max()
         assert d < 0.01, d
+
+
+def test_training_choices_decode_aligned_flings_at_the_episode_target() -> None:
+    """With fling_place: target, the flings a training episode runs (explored or greedy)
+    are laid at the episode's goal pose, not at the table centre."""
+    obs = _synthetic_obs()
+    cfg = ValueMapConfig.compact(search="full", fling_place="target", fling_place_offset=0.1)
+    policy = ValueMapPolicy(cfg)
+    target = Pose2D(0.05, -0.02, 0.3)
+    top = np.array([-math.sin(0.3), math.cos(0.3)])
+    rng = np.random.default_rng(0)
+    flings = [c.action for c in (training.choose_action(policy, obs, target, (1.0, 1.0), rng) for _ in range(12))
+              if isinstance(c.action, Fling)]
+    assert flings
+    for f in flings:
+        np.testing.assert_allclose(f.place, np.array([0.05, -0.02]) - 0.1 * top, atol=1e-12)
+        np.testing.assert_allclose(f.direction, top, atol=1e-12)
 
 
 def test_a_refused_mapped_expert_action_is_mapped_elsewhere_the_next_time() -> None:
