@@ -20,9 +20,10 @@ mapping costs is measured side by side:
         [--variants expert,mapped,...] [--config skills/checkpoints/funnel_shirt.yaml] [--out rows.jsonl]
 
 Each episode runs in a fresh process (pybullet's results depend on what ran before).
-Prints one row per episode as it ends, a table (IoU at the start, after each step, final;
-refusals; early ends) and one summary line with each variant's mean final IoU and its
-paired difference from the first variant.
+Prints one row per episode as it ends, a table (IoU at the start, after each step, final,
+the best after acting; refusals; early ends) and one summary line with each variant's
+mean final IoU, its paired difference from the first variant, and its best-step IoU.
+``--summarise ROWS.jsonl`` tables rows kept by ``--out`` (over the tasks every variant has).
 """
 
 from __future__ import annotations
@@ -123,6 +124,49 @@ def episode(job: tuple[str, str, int, str, int]) -> dict:
         backend.close()
 
 
+def report(rows: dict[str, list[dict]], steps: int, wall: float | None = None) -> None:
+    """The table and the summary line, over the tasks every variant ran (paired)."""
+    variants = list(rows)
+    common = set.intersection(*({r["index"] for r in rs} for rs in rows.values())) if rows else set()
+    rows = {v: sorted((r for r in rs if r["index"] in common), key=lambda r: r["index"]) for v, rs in rows.items()}
+    n = len(common)
+    w = max(30, *(len(v) + 2 for v in variants))
+    print(f"\n{'variant (n = %d)' % n:<{w}}{'start':>7}" + "".join(f"{'step %d' % (s + 1):>8}" for s in range(steps))
+          + f"{'final':>8}{'best':>8}{'refused':>9}{'ended':>7}")
+    base = {r["index"]: r["final"] for r in rows[variants[0]]}
+    summary = []
+    for v in variants:
+        rs = rows[v]
+        # A step an episode did not reach (it ended early) counts at its final IoU.
+        per_step = [np.mean([r["ious"][s] if len(r["ious"]) > s else r["final"] for r in rs]) for s in range(steps)]
+        finals = np.array([r["final"] for r in rs])
+        best = np.mean([max(r["ious"]) if r["ious"] else r["start"] for r in rs])  # the best after acting
+        print(f"{v:<{w}}{np.mean([r['start'] for r in rs]):>7.3f}" + "".join(f"{x:>8.3f}" for x in per_step)
+              + f"{finals.mean():>8.3f}{best:>8.3f}{sum(r['refusals'] for r in rs):>9}{sum(bool(r['error']) for r in rs):>7}")
+        d = np.array([r["final"] - base[r["index"]] for r in rs])
+        se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
+        summary.append(f"{v} {finals.mean():.3f}" + ("" if v == variants[0] else f" ({d.mean():+.3f} +- {se:.3f})")
+                       + f", best {best:.3f}")
+    print(f"summary: final IoU after {steps} expert steps, {n} hard shirts: " + "; ".join(summary)
+          + ("" if wall is None else f"; {wall:.0f} s"))
+
+
+def summarise(path: str) -> int:
+    rows: dict[str, list[dict]] = {}
+    try:
+        lines = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    except (OSError, json.JSONDecodeError) as exc:
+        print(f"--summarise {path}: {exc}", file=sys.stderr)
+        return 2
+    for r in lines:
+        rows.setdefault(r["variant"], []).append(r)
+    if not rows:
+        print(f"--summarise {path}: no rows", file=sys.stderr)
+        return 2
+    report(rows, max(len(r["ious"]) for r in lines))
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=8)
@@ -133,7 +177,10 @@ def main() -> int:
     parser.add_argument("--config", default="skills/checkpoints/funnel_shirt.yaml",
                         help="training config whose policy settings decode the mapped actions")
     parser.add_argument("--out", default=None, help="also write each row to this JSON-lines file")
+    parser.add_argument("--summarise", default=None, metavar="ROWS", help="table rows kept by --out, and stop")
     args = parser.parse_args()
+    if args.summarise:
+        return summarise(args.summarise)
     if not Path(args.tasks).exists():
         print(f"{args.tasks}: no such task file (bench/funnel_table.py makes it)", file=sys.stderr)
         return 2
@@ -168,24 +215,7 @@ def main() -> int:
     finally:
         if out:
             out.close()
-    print(f"\n{'variant (n = %d)' % args.n:<30}{'start':>7}" + "".join(f"{'step %d' % (s + 1):>8}" for s in range(args.steps))
-          + f"{'final':>8}{'refused':>9}{'ended':>7}")
-    base = {r["index"]: r["final"] for r in rows[merged[0]]}
-    summary = []
-    for v in merged:
-        rs = sorted(rows[v], key=lambda r: r["index"])
-        per_step = []
-        for s in range(args.steps):
-            vals = [r["ious"][s] if len(r["ious"]) > s else r["final"] for r in rs]
-            per_step.append(np.mean(vals))
-        finals = np.array([r["final"] for r in rs])
-        print(f"{v:<30}{np.mean([r['start'] for r in rs]):>7.3f}" + "".join(f"{x:>8.3f}" for x in per_step)
-              + f"{finals.mean():>8.3f}{sum(r['refusals'] for r in rs):>9}{sum(bool(r['error']) for r in rs):>7}")
-        d = np.array([r["final"] - base[r["index"]] for r in rs if r["index"] in base])
-        se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
-        summary.append(f"{v} {finals.mean():.3f}" + ("" if v == merged[0] else f" ({d.mean():+.3f} +- {se:.3f})"))
-    print(f"summary: final IoU after {args.steps} expert steps, {args.n} hard shirts: " + "; ".join(summary)
-          + f"; {time.monotonic() - t0:.0f} s")
+    report(rows, args.steps, time.monotonic() - t0)
     return 0
 
 

@@ -397,6 +397,11 @@ def test_checkpoint_round_trip(tmp_path) -> None:
     pol = ValueMapPolicy(checkpoint=path)
     assert pol.config == cfg
     assert isinstance(make_policy({"value_maps": {"checkpoint": str(path)}}), ValueMapPolicy)
+    # A tree's settings apply over the checkpoint's own (not over the paper preset's).
+    aligned = make_policy({"value_maps": {"checkpoint": str(path), "fling_place": "target", "alpha": 0.4}})
+    assert aligned.config == cfg.model_copy(update={"fling_place": "target", "alpha": 0.4})
+    with pytest.raises(PolicySpecError, match="views.resolution: expected 128, found 64"):
+        make_policy({"value_maps": {"checkpoint": str(path), "resolution": 128}})
 
 
 def test_mismatched_checkpoint_is_refused_with_the_differences(tmp_path) -> None:

@@ -838,7 +838,9 @@ class ValueMapPolicy:
 
         Keys: ``checkpoint``, ``variant`` ("paper", "compact", "implementation"),
         ``device``, ``refused_radius``, ``max_checks``, and any :class:`ValueMapConfig`
-        field as an override.
+        field as an override: of the checkpoint's own settings when there is a
+        checkpoint and no ``variant`` (e.g. ``alpha`` or ``fling_place``; its network and
+        views must stay as trained), else of the variant's preset.
         """
         from funnels.skills.policies import PolicySpecError
 
@@ -854,6 +856,9 @@ class ValueMapPolicy:
         try:
             if variant is None and not opts:
                 config = None  # the checkpoint's, or the compact preset
+            elif variant is None and checkpoint is not None:
+                stored = load_checkpoint(checkpoint, map_location="cpu").config
+                config = ValueMapConfig(**{**stored.model_dump(), **opts})
             else:
                 presets = {"paper": ValueMapConfig.paper, "compact": ValueMapConfig.compact,
                            "implementation": ValueMapConfig.implementation}
