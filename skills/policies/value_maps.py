@@ -27,9 +27,10 @@ maps (pose-invariant) are unaffected. The positional grid is in this goal frame.
   location and direction follow the target alignment"): whatever the view, it swings
   towards the target garment's top and the grasp line is released
   ``fling_place_offset`` m behind the target position, so the view's rotation and zoom
-  only choose which two points are grasped. A grasp where the cloth was lies anywhere
-  on the table, and an expert's flings mapped so landed 0.3-0.4 IoU below the
-  expert's own (``bench/mapped_expert.py``).
+  only choose which two points are grasped. Released where grasped, the garment lands
+  wherever those points lay: the expert's actions mapped to such flings reached a
+  best-step IoU 0.17 below the expert's own, and none below it laid at the target
+  (``bench/mapped_expert.py``, session 36).
   REFERENCE.md words the grasp as (row +- 16, col); the brief for this module puts the
   grasp line along the row so that "up" is the fling direction, and that is what is done.
 * Pick&place at (row, col): pick there, place at (row, col + 10), "10 px further along
