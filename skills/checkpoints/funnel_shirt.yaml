@@ -1,11 +1,14 @@
 # Training config of skills/checkpoints/funnel_shirt.pt, a CPU-sized shirt funnel policy.
-# Trained with:  funnels train funnel --config skills/checkpoints/funnel_shirt.yaml --out runs/funnel_shirt
-# (session 34: 69 of its 75 episodes, see README "The learned policy"; about an hour with
-# 2 workers on 2 cores). Where it departs from the paper's values (configs/train_funnel.yaml),
-# the comment says why: this run has about an hour of CPU, the paper 12,500 episodes on
-# 4 GPUs for 2 days.
+# Trained with:  funnels train funnel --config skills/checkpoints/funnel_shirt.yaml --out runs/funnel_shirt --time-limit 3300
+# (session 36: 69 of its 75 episodes in 57 min with 2 workers on 2 cores, when the time limit
+# stopped it; --max-episodes 69 runs as many; see README "The learned policy"). Where it
+# departs from the paper's values (configs/train_funnel.yaml), the comment says why: this
+# run has about an hour of CPU, the paper 12,500 episodes on 4 GPUs for 2 days.
 category: shirt
-policy: {variant: compact}      # 0.8 M parameters, 96 views of 64 px (the paper-size net is a GPU net)
+policy:
+  variant: compact              # 0.8 M parameters, 96 views of 64 px (the paper-size net is a GPU net)
+  fling_place: target           # the paper's Aligned-Fling: laid at the target, not where grasped
+  fling_place_offset: 0.1       # released 0.1 m behind the target (bench/mapped_expert.py, train shirts)
 episodes: 75
 steps_per_episode: 5            # paper 8: the first flings carry most of the reward on hard tasks
 kind: hard                      # the evaluation is on hard shirts
