@@ -68,7 +68,7 @@ def episode(job: tuple[str, str, int, str, int]) -> dict:
     config_path, tasks_path, index, spec, steps = job
     from funnels.robots.sim.tasks import load_tasks
     from funnels.skills.policies import training
-    from funnels.skills.policies.value_maps import ValueMapPolicy
+    from funnels.skills.policies.value_maps import ValueMapPolicy, aligned_fling_landing
 
     mode, overrides = parse_variant(spec)
     config = training.load_train_config(config_path)
@@ -84,11 +84,9 @@ def episode(job: tuple[str, str, int, str, int]) -> dict:
         if mode == "re-aimed flings" and type(own.action).__name__ == "Fling":
             fling = training.policy_side_fling(expert, obs, target, own.action)
             cfg = policy.config
-            if cfg.fling_place == "target":  # laid as the decoded flings are (value_maps.decode_action)
-                top = np.array([-np.sin(target.theta), np.cos(target.theta)])
-                place = np.array([target.x, target.y]) - top * cfg.fling_place_offset
-                fling = dataclasses.replace(fling, direction=(float(top[0]), float(top[1])),
-                                            place=(float(place[0]), float(place[1])))
+            if cfg.fling_place == "target":  # laid as the decoded flings are
+                direction, place = aligned_fling_landing(target, cfg.fling_place_offset)
+                fling = dataclasses.replace(fling, direction=direction, place=place)
             return dataclasses.replace(own, action=fling)
         return own
 

@@ -681,6 +681,16 @@ def select_action(combined: np.ndarray, valid: np.ndarray, *,
     return None
 
 
+def aligned_fling_landing(target: Pose2D | Sequence[float] | None,
+                          offset: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """An Aligned-Fling's (direction, place): swung towards the goal garment's top, the
+    grasp line released ``offset`` m behind ``target`` (None: the table centre, heading 0)."""
+    pose = Pose2D() if target is None else (target if isinstance(target, Pose2D) else Pose2D(*target))
+    top = np.array([-math.sin(pose.theta), math.cos(pose.theta)])
+    place = np.array([pose.x, pose.y]) - top * offset
+    return (float(top[0]), float(top[1])), (float(place[0]), float(place[1]))
+
+
 def decode_action(selection: Selection, stack: ViewStack, observation: Observation,
                   config: ValueMapConfig, target: Pose2D | Sequence[float] | None = None) -> Fling | PickPlace:
     """Turn a chosen pixel into a table-frame :class:`Fling` or :class:`PickPlace`.
@@ -696,11 +706,8 @@ def decode_action(selection: Selection, stack: ViewStack, observation: Observati
     if selection.primitive == "pick_place":
         return PickPlace(pick=_point(a), place=_point(b), lift=config.pick_place_lift)
     if config.fling_place == "target":
-        pose = Pose2D() if target is None else (target if isinstance(target, Pose2D) else Pose2D(*target))
-        top = np.array([-math.sin(pose.theta), math.cos(pose.theta)])  # the goal garment's top
-        place = np.array([pose.x, pose.y]) - top * config.fling_place_offset
-        return Fling(left=_point(a), right=_point(b), height=config.fling_height,
-                     direction=(float(top[0]), float(top[1])), place=(float(place[0]), float(place[1])))
+        direction, place = aligned_fling_landing(target, config.fling_place_offset)
+        return Fling(left=_point(a), right=_point(b), height=config.fling_height, direction=direction, place=place)
     # Direction: the view's up at the grasp midpoint, on the table plane, made exactly
     # perpendicular to the grasp line (a tilted camera would skew it otherwise).
     mid = stack.view_to_image(selection.view, [[selection.row, selection.col]])
