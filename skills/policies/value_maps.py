@@ -681,11 +681,16 @@ def select_action(combined: np.ndarray, valid: np.ndarray, *,
     return None
 
 
+def _as_pose(target: Pose2D | Sequence[float] | None) -> Pose2D:
+    """A goal pose given as a Pose2D, (x, y, theta) or None (the table centre, heading 0)."""
+    return Pose2D() if target is None else (target if isinstance(target, Pose2D) else Pose2D(*target))
+
+
 def aligned_fling_landing(target: Pose2D | Sequence[float] | None,
                           offset: float) -> tuple[tuple[float, float], tuple[float, float]]:
     """An Aligned-Fling's (direction, place): swung towards the goal garment's top, the
     grasp line released ``offset`` m behind ``target`` (None: the table centre, heading 0)."""
-    pose = Pose2D() if target is None else (target if isinstance(target, Pose2D) else Pose2D(*target))
+    pose = _as_pose(target)
     top = np.array([-math.sin(pose.theta), math.cos(pose.theta)])
     place = np.array([pose.x, pose.y]) - top * offset
     return (float(top[0]), float(top[1])), (float(place[0]), float(place[1]))
@@ -777,7 +782,7 @@ def _target_frame(observation: Observation, target: Pose2D | Sequence[float] | N
     top direction ``(-sin theta, cos theta)`` relative to image up, measured through the
     camera so any camera pose works; the views are turned by minus it.
     """
-    pose = Pose2D() if target is None else (target if isinstance(target, Pose2D) else Pose2D(*target))
+    pose = _as_pose(target)
     cam = observation.camera
     top = np.array([-math.sin(pose.theta), math.cos(pose.theta)])
     uv = cam.table_to_pixel(np.array([[pose.x, pose.y, 0.0], [pose.x + 0.1 * top[0], pose.y + 0.1 * top[1], 0.0]]))
