@@ -66,8 +66,10 @@ def parse_variant(spec: str) -> tuple[str, dict[str, float | str]]:
 def episode(job: tuple[str, str, int, str, int]) -> dict:
     """One expert episode of variant ``spec`` on task ``index`` (in a fresh process)."""
     config_path, tasks_path, index, spec, steps = job
+    from funnels.robots.base import Pose2D
     from funnels.robots.sim.tasks import load_tasks
     from funnels.skills.policies import training
+    from funnels.skills.policies.expert import ExpertPolicy
     from funnels.skills.policies.value_maps import ValueMapPolicy, aligned_fling_landing
 
     mode, overrides = parse_variant(spec)
@@ -105,9 +107,6 @@ def episode(job: tuple[str, str, int, str, int]) -> dict:
     try:
         task = load_tasks(tasks_path)[index]
         policy = ValueMapPolicy(config.value_map_config(), seed=config.seed)
-        from funnels.skills.policies.expert import ExpertPolicy
-        from funnels.robots.base import Pose2D
-
         target = Pose2D(*task.goal_pose)
         t0 = time.monotonic()
         stats = training.collect_episode(
