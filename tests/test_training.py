@@ -164,6 +164,33 @@ def test_sigterm_stops_training_as_ctrl_c_does() -> None:
     assert signal.getsignal(signal.SIGTERM) == before
 
 
+
+@pytest.mark.slow
+def test_init_from_starts_a_new_run_from_a_checkpoints_weights(run, tasks, tmp_path) -> None:
+    """``--init-from``: more training on top of a shipped policy, whose replay buffer is
+    not shipped: the new run starts from its weights with its own counters and replay,
+    says so in its checkpoints, and resumes as any run does."""
+    out, _, _ = run
+    source = load_checkpoint(out / "checkpoint.pt", tiny_config(tasks).value_map_config())
+    cfg = tiny_config(tasks, seed=4)  # another seed: other episodes than the source's
+    started = train(cfg, tmp_path, progress=False, max_episodes=0, init_from=out / "checkpoint.pt")
+    assert started["episodes"] == 0 and started["replay"] == 0
+    first = load_checkpoint(tmp_path / "checkpoint.pt", cfg.value_map_config())
+    for name, tensor in source.model.state_dict().items():
+        assert torch.equal(first.model.state_dict()[name], tensor), name
+    assert first.extra["init_from"] == str(out / "checkpoint.pt")
+    assert first.extra["counters"]["episodes"] == 0
+    resumed = train(cfg, tmp_path, progress=False, max_episodes=1, init_from=out / "checkpoint.pt")
+    assert resumed["episodes"] == 1  # resumed its own checkpoint, not started again
+    assert load_checkpoint(tmp_path / "checkpoint.pt").extra["init_from"] == str(out / "checkpoint.pt")
+    # Weights that do not fit the config's network and views are refused, naming the field.
+    views = dict(TINY_POLICY, rotations=[0.0, 180.0])
+    with pytest.raises(CheckpointError, match=r"views\.rotations: expected \[0\.0, 180\.0\], found"):
+        train(tiny_config(tasks, policy=views), tmp_path / "other", progress=False,
+              init_from=out / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="no such file"):
+        train(cfg, tmp_path / "missing", progress=False, init_from=tmp_path / "nope.pt")
+
 # -------------------------------------------------------------------------- refusals
 @pytest.mark.slow
 def test_mismatched_or_corrupt_checkpoints_are_refused(run, tasks, tmp_path) -> None:

@@ -1051,7 +1051,8 @@ class _Pool:
 
 def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = True,
           ray_address: str | None = None, progress: bool = True, *, workers: int | None = None,
-          max_episodes: int | None = None, time_limit_s: float | None = None) -> dict[str, Any]:
+          max_episodes: int | None = None, time_limit_s: float | None = None,
+          init_from: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     """Train (or resume training) a funnel policy; see the module docstring.
 
     Args:
@@ -1065,6 +1066,10 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
         workers: Overrides ``config.workers`` (0: in this process, no Ray).
         max_episodes: Stop after this many episodes in this call (for training in chunks).
         time_limit_s: Stop dispatching new episodes after this many seconds in this call.
+        init_from: A new run (no checkpoint in ``out_dir`` yet) starts from this
+            checkpoint's weights (a shipped policy or another run's; it must fit the config's
+            network and views) with a fresh optimiser, replay buffer and counters: more
+            training on top of it. A run that has a checkpoint resumes it, as without.
 
     Returns:
         A summary: counters, last loss, checkpoint path, whether it was interrupted.
@@ -1085,6 +1090,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
     sample_rng = np.random.default_rng([config.seed, 29])
     optimizer_state = None
     replay_count: int | None = None
+    started_from: str | None = None  # the weights a fine-tuning run started from, kept in its checkpoints
     if ckpt.exists():
         if not resume:
             raise TrainingError(f"{ckpt} exists; resume it, or train into another directory")
@@ -1098,12 +1104,17 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
             raise TrainingError(f"checkpoint {ckpt} was trained with another config: " + "; ".join(diffs))
         model = loaded.model
         optimizer_state = loaded.optimizer_state
+        started_from = extra.get("init_from")
         counters = _Counters(**{k: v for k, v in extra.get("counters", {}).items() if k in _Counters().__dict__})
         replay_count = int(extra.get("replay", {}).get("count", 0))
         if "sample_rng" in extra:
             sample_rng.bit_generator.state = extra["sample_rng"]
         if "torch_rng" in extra:
             torch.set_rng_state(extra["torch_rng"])
+    elif init_from is not None:
+        torch.manual_seed(config.seed)
+        model = load_checkpoint(init_from, vcfg, map_location="cpu").model
+        started_from = str(init_from)
     else:
         torch.manual_seed(config.seed)
         model = FactorisedValueNet(vcfg)
@@ -1129,6 +1140,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
             "train_config": config.model_dump(mode="json"), "counters": counters.plain(),
             "replay": {"dir": "replay", "count": replay.count},
             "sample_rng": sample_rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+            **({"init_from": started_from} if started_from else {}),
         })
 
     n_workers = config.workers if workers is None else workers
@@ -1311,6 +1323,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--max-episodes", type=int, help="stop after this many episodes in this call")
     ap.add_argument("--time-limit", type=float, help="stop dispatching episodes after this many seconds")
     ap.add_argument("--no-resume", action="store_true", help="refuse to continue an existing checkpoint")
+    ap.add_argument("--init-from", type=Path, metavar="CHECKPOINT",
+                    help="a new run starts from this checkpoint's weights (fresh optimiser, replay and counters)")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     args = ap.parse_args(argv)
     overrides = {} if args.episodes is None else {"episodes": args.episodes}
@@ -1318,7 +1332,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = load_train_config(args.config, overrides) if args.config else TrainConfig(**overrides)
         summary = train(config, args.out, resume=not args.no_resume, ray_address=args.ray_address,
                         progress=not args.quiet, workers=args.workers, max_episodes=args.max_episodes,
-                        time_limit_s=args.time_limit)
+                        time_limit_s=args.time_limit, init_from=args.init_from)
     except TreeError as exc:
         print(exc, file=sys.stderr)
         return 2
