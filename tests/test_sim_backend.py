@@ -122,7 +122,8 @@ def test_tasks_reset_to_exactly_the_stored_positions(tmp_path) -> None:
     tasks = [make_task(c, kind, 0, 5, world=world, vertex_budget=240, gen=CHEAP)
              for c in CATEGORIES for kind in ("hard", "easy")]
     world.close()
-    path = save_tasks(tasks, tmp_path / "tasks.npz")
+    path = save_tasks(tasks, tmp_path / "not" / "yet" / "tasks.npz")  # folders made, no temp file left
+    assert list(path.parent.iterdir()) == [path]
     loaded = load_tasks(path)
     assert [t.kind for t in loaded] == [t.kind for t in tasks]
     b = SimBackend(image_size=64)

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import tempfile
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -333,8 +335,17 @@ def save_tasks(tasks: list[Task], path: str | Path) -> Path:
         d.pop("goal_canonical")
         meta.append(d)
     arrays["meta"] = np.array(json.dumps({"version": 1, "tasks": meta}))
-    with open(path, "wb") as f:
-        np.savez_compressed(f, **arrays)
+    # Generating tasks takes minutes: a missing folder must not lose them at the end, and
+    # an interrupted write must not leave a file that looks whole.
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
     return path
 
 
