@@ -465,6 +465,11 @@ def test_config_file_holds_the_paper_defaults() -> None:
     assert cfg.exploration.epsilons(5000) == (0.5, 0.25)
     shipped = load_train_config(ROOT / "skills" / "checkpoints" / "funnel_shirt.yaml")
     assert shipped.category == "shirt" and shipped.value_map_config().variant == "compact"
+    # The fine-tuning example says "everything else as stage 1": hold it to that.
+    stage2 = load_train_config(ROOT / "skills" / "checkpoints" / "funnel_shirt_stage2.yaml")
+    differs = {k for k, v in stage2.model_dump().items() if v != shipped.model_dump()[k]}
+    assert differs <= {"episodes", "warm_start", "seed"}, differs
+    assert stage2.value_map_config() == shipped.value_map_config()
 
 
 def test_config_errors_point_at_file_line_and_column(tmp_path) -> None:
