@@ -58,14 +58,21 @@ class FaultLimits:
             shirts: 12.0-12.2x "blow-ups" at t = 0 of the approach).
         off_table: how far (m) beyond the table edge a vertex may hang.
         min_z: any vertex below this height (m) fell off the table or through it.
+        hang_growth: a motion that starts with the cloth hanging near ``off_table`` or
+            ``min_z`` (but within them) may let it hang this much further (m) before it
+            counts, as ``stuck_growth`` for stretch: a cloth settled over the edge slid
+            past the limit in the first steps of each later action, each was refused and
+            put back there, and the funnel gave up (learned policy's fold row, session
+            40, task 0: five refusals at t <= 0.05 s).
         recoveries_after_release: a blow-up once both grippers have let go is the
             stacked layers' self-collision, not the action (folds blew up in their
             retreat, measured): the last good state is restored and the motion goes on,
             this many times at most; before the release a blow-up fails the motion. An
             iron stroke, which never touches the cloth in this sim, is forgiven the same. Cloth
             that leaves the table always fails it (a fold that dragged the shirt off the
-            table, restored to a state already sliding off, was measured as a fold), and
-            goes back to where the motion started.
+            table, restored to a state already sliding off, was measured as a fold). A
+            failed motion that had grasped the cloth puts it back where it started; one
+            that had not (the state blew up on its own) restores the last good state.
     """
 
     max_speed: float = 15.0
@@ -74,6 +81,7 @@ class FaultLimits:
     stuck_growth: float = 1.25
     off_table: float = 0.3
     min_z: float = -0.15
+    hang_growth: float = 0.1
     recoveries_after_release: int = 3
 
 
@@ -117,6 +125,7 @@ class ClothMonitor:
         self._since_good = 0
         self._fast = 0
         self.stretch_at_start = 0.0
+        self.overhang_at_start, self.lowest_at_start = 0.0, 0.0
         self.recent_stretch: collections.deque[float] = collections.deque(maxlen=STRETCH_LOOKBACK)
 
     def reset(self, positions: np.ndarray, settled: bool = True) -> None:
@@ -133,6 +142,7 @@ class ClothMonitor:
         """A motion (or a restored state) starts from ``positions``: the stretch limit
         allows for what is already there."""
         self.stretch_at_start = self.stretch(positions)
+        self.overhang_at_start, self.lowest_at_start = self.overhang(positions)
         self.recent_stretch.clear()
         self.recent_stretch.append(self.stretch_at_start)
 
@@ -140,6 +150,13 @@ class ClothMonitor:
         """The largest edge length over rest length."""
         e, rest = self.b.edges, self.b.rest_lengths
         return float((np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) / rest).max())
+
+    def overhang(self, v: np.ndarray) -> tuple[float, float]:
+        """How far (m) the cloth reaches past the table's edge (0 when inside), and its
+        lowest vertex's height."""
+        hx, hy = self.b.world.config.table_half
+        past = max(float(np.abs(v[:, 0]).max()) - hx, float(np.abs(v[:, 1]).max()) - hy, 0.0)
+        return past, float(v[:, 2].min())
 
     def after_step(self, v: np.ndarray) -> ClothFault | None:
         """Update with the new positions; returns what is wrong with them, if anything."""
@@ -162,7 +179,13 @@ class ClothMonitor:
             words = STRETCH_FAULT.format(stretch=stretch, limit=limit, before=before, ago=ago)
             return ClothFault(f"the cloth blew up ({words})", True)
         hx, hy = b.world.config.table_half
-        out = (np.abs(v[:, 0]) > hx + lim.off_table) | (np.abs(v[:, 1]) > hy + lim.off_table) | (v[:, 2] < lim.min_z)
+        # Grown only from a start within the limits: cloth already off the table stays off.
+        past, low = lim.off_table, lim.min_z
+        if self.overhang_at_start <= lim.off_table:
+            past = max(past, self.overhang_at_start + lim.hang_growth)
+        if self.lowest_at_start >= lim.min_z:
+            low = min(low, self.lowest_at_start - lim.hang_growth)
+        out = (np.abs(v[:, 0]) > hx + past) | (np.abs(v[:, 1]) > hy + past) | (v[:, 2] < low)
         if out.any():
             return ClothFault(f"the cloth left the table ({int(out.sum())} vertices off it)", blew_up=False)
         alpha = min(1.0, dt / max(b.settle.window, dt))
@@ -297,7 +320,15 @@ class SimMotion:
                 self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
                            "the cloth put back where the action found it", to=self.start_positions)
                 return True
-            elif fault:
+            elif fault and self._touched:
+                # The action undone whole, as for cloth off the table: its last good state
+                # (mid-air in a lift or swing) may hold the stress that blew up, and the
+                # next action's approach blew up again before any grasp (learned policy's
+                # fold row, session 40: 65 of its 229 blow-ups were such).
+                self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
+                           "the cloth put back where the action found it", to=self.start_positions)
+                return True
+            elif fault:  # before any grasp: the state's own, so the one just before it
                 self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
                            "restored the last good state")
                 return True
