@@ -313,18 +313,11 @@ class SimMotion:
                 self.recovered.append(f"{fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)})")
                 self._release_recoveries += 1
                 b.restore_last_good()
-            elif fault and not fault.blew_up:
-                # Cloth sliding off the table: the last good state is already at the edge
-                # and every later action failed at its first step (fold_pants, 3 refusals,
-                # measured), so the refused action is undone whole.
-                self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
-                           "the cloth put back where the action found it", to=self.start_positions)
-                return True
-            elif fault and self._touched:
-                # The action undone whole, as for cloth off the table: its last good state
-                # (mid-air in a lift or swing) may hold the stress that blew up, and the
-                # next action's approach blew up again before any grasp (learned policy's
-                # fold row, session 40: 65 of its 229 blow-ups were such).
+            elif fault and (not fault.blew_up or self._touched):
+                # The action undone whole. Cloth sliding off the table: the last good state
+                # is already at the edge and every later action failed at its first step
+                # (fold_pants, 3 refusals, measured). A blow-up of grasped cloth: its last
+                # good state (mid-air in a lift or swing) may hold the stress that blew up.
                 self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
                            "the cloth put back where the action found it", to=self.start_positions)
                 return True
