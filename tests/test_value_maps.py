@@ -379,7 +379,7 @@ def test_coarse_to_fine_finds_an_optimum_between_coarse_views(policy: ValueMapPo
 
 
 # --------------------------------------------------------------------------- checkpoints
-def test_checkpoint_round_trip(tmp_path) -> None:
+def test_checkpoint_round_trip(tmp_path, monkeypatch) -> None:
     cfg = ValueMapConfig.compact(category="shirt")
     torch.manual_seed(3)
     net = FactorisedValueNet(cfg)
@@ -398,8 +398,12 @@ def test_checkpoint_round_trip(tmp_path) -> None:
     assert pol.config == cfg
     assert isinstance(make_policy({"value_maps": {"checkpoint": str(path)}}), ValueMapPolicy)
     # A tree's settings apply over the checkpoint's own (not over the paper preset's).
+    reads = []
+    real_load = torch.load
+    monkeypatch.setattr(torch, "load", lambda *a, **k: reads.append(a[0]) or real_load(*a, **k))
     aligned = make_policy({"value_maps": {"checkpoint": str(path), "fling_place": "target", "alpha": 0.4}})
     assert aligned.config == cfg.model_copy(update={"fling_place": "target", "alpha": 0.4})
+    assert len(reads) == 1  # the file is read once, overrides or not
     with pytest.raises(PolicySpecError, match="views.resolution: expected 128, found 64"):
         make_policy({"value_maps": {"checkpoint": str(path), "resolution": 128}})
 

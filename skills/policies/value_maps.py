@@ -487,7 +487,8 @@ def _same(a: Any, b: Any) -> bool:
 
 
 def load_checkpoint(path: str | os.PathLike[str], config: ValueMapConfig | None = None,
-                    *, map_location: str | torch.device = "cpu") -> LoadedCheckpoint:
+                    *, map_location: str | torch.device = "cpu",
+                    overrides: Mapping[str, Any] | None = None) -> LoadedCheckpoint:
     """Load a checkpoint, refusing one that does not fit ``config``.
 
     Args:
@@ -495,11 +496,17 @@ def load_checkpoint(path: str | os.PathLike[str], config: ValueMapConfig | None 
         config: What the caller expects; category, network and views must match. None:
             take the configuration stored in the checkpoint.
         map_location: Device for the tensors.
+        overrides: With ``config`` None, :class:`ValueMapConfig` fields to change in the
+            stored configuration (acting settings such as ``alpha``; the network and views
+            must still match).
 
     Raises:
         CheckpointError: Naming the file and, for a mismatch, every differing field as
             ``field: expected X, found Y``.
+        pydantic.ValidationError: ``overrides`` that are not a valid configuration.
     """
+    if config is not None and overrides:
+        raise ValueError("load_checkpoint: give config or overrides, not both")
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path}: no such file")
@@ -518,12 +525,15 @@ def load_checkpoint(path: str | os.PathLike[str], config: ValueMapConfig | None 
     meta = payload.get("metadata")
     if not isinstance(meta, Mapping) or "state_dict" not in payload:
         raise CheckpointError(f"{path}: metadata or state_dict missing")
+    check = config is not None or bool(overrides)  # the stored config fits itself
     if config is None:
         try:
             config = ValueMapConfig(**meta["config"])
         except (KeyError, TypeError, ValidationError) as exc:
             raise CheckpointError(f"{path}: stored config is invalid ({exc})") from None
-    else:
+        if overrides:
+            config = ValueMapConfig(**{**config.model_dump(), **overrides})
+    if check:
         expected = checkpoint_metadata(config)
         keys = ("category", "network", "views")
         diffs = _differences({k: expected[k] for k in keys}, meta)
@@ -813,6 +823,8 @@ class ValueMapPolicy:
             neighbour, and was refused the same way (blow-ups, reach).
         max_checks: Dry runs (``feasible``) spent per action before the best remaining
             one is offered unchecked (the backend's start still checks it).
+        overrides: With a checkpoint and no ``config``: fields of its stored config to
+            change (see :func:`load_checkpoint`).
 
     Attributes:
         last_maps: Value maps of the chosen view, for logging: ``{"fling"|"pick_place":
@@ -826,11 +838,12 @@ class ValueMapPolicy:
 
     def __init__(self, config: ValueMapConfig | None = None, checkpoint: str | os.PathLike[str] | None = None,
                  *, reachable: Reachability | None = None, device: str | torch.device = "cpu",
-                 seed: int = 0, refused_radius: float = 0.05, max_checks: int = 8) -> None:
+                 seed: int = 0, refused_radius: float = 0.05, max_checks: int = 8,
+                 overrides: Mapping[str, Any] | None = None) -> None:
         self.device = torch.device(device)
         self.refused_radius, self.max_checks = float(refused_radius), int(max_checks)
         if checkpoint is not None:
-            loaded = load_checkpoint(checkpoint, config, map_location=self.device)
+            loaded = load_checkpoint(checkpoint, config, map_location=self.device, overrides=overrides)
             self.config, model = loaded.config, loaded.model
         else:
             self.config = config or ValueMapConfig.compact()
@@ -869,9 +882,8 @@ class ValueMapPolicy:
         try:
             if variant is None and not opts:
                 config = None  # the checkpoint's, or the compact preset
-            elif variant is None and checkpoint is not None:
-                stored = load_checkpoint(checkpoint, map_location="cpu").config
-                config = ValueMapConfig(**{**stored.model_dump(), **opts})
+            elif variant is None and checkpoint is not None:  # over the checkpoint's own, read once
+                return cls(None, checkpoint, device=device, overrides=opts, **acting)
             else:
                 presets = {"paper": ValueMapConfig.paper, "compact": ValueMapConfig.compact,
                            "implementation": ValueMapConfig.implementation}
