@@ -465,11 +465,38 @@ def test_config_file_holds_the_paper_defaults() -> None:
     assert cfg.exploration.epsilons(5000) == (0.5, 0.25)
     shipped = load_train_config(ROOT / "skills" / "checkpoints" / "funnel_shirt.yaml")
     assert shipped.category == "shirt" and shipped.value_map_config().variant == "compact"
-    # The fine-tuning example says "everything else as stage 1": hold it to that.
+    # The fine-tuning example starts from stage 1 (base:) and changes what it says.
     stage2 = load_train_config(ROOT / "skills" / "checkpoints" / "funnel_shirt_stage2.yaml")
     differs = {k for k, v in stage2.model_dump().items() if v != shipped.model_dump()[k]}
     assert differs <= {"episodes", "warm_start", "seed"}, differs
     assert stage2.value_map_config() == shipped.value_map_config()
+
+
+def test_a_config_starts_from_its_base_and_errors_name_the_file_they_are_in(tmp_path) -> None:
+    (tmp_path / "stage1.yaml").write_text("category: shirt\nepisodes: 10\nlr: 0.001\n"
+                                          "policy:\n  variant: compact\n  alpha: 0.5\n"
+                                          "exploration: {start: 0.5, minimum: 0.1}\n")
+    (tmp_path / "more").mkdir()
+    child = tmp_path / "more" / "stage2.yaml"
+    child.write_text("base: ../stage1.yaml\nepisodes: 20\nexploration: {start: 0.3}\nseed: 4\n")
+    cfg = load_train_config(child)
+    assert (cfg.episodes, cfg.seed, cfg.lr) == (20, 4, 0.001)
+    assert (cfg.exploration.start, cfg.exploration.minimum) == (0.3, 0.1)  # mappings merge key by key
+    assert cfg.value_map_config().alpha == 0.5
+    assert load_train_config(child, {"seed": 9}).seed == 9  # the command line's --seed
+    child.write_text("base: ../stage1.yaml\nlr: -1\n")
+    with pytest.raises(TreeError, match=r"stage2\.yaml:2:5: 'lr'"):
+        load_train_config(child)
+    (tmp_path / "stage1.yaml").write_text("category: shirt\npolicy:\n  variant: compact\n  alpha: 2\n")
+    with pytest.raises(TreeError, match=r"stage1\.yaml:4:10: 'policy\.alpha'"):
+        load_train_config(child)
+    child.write_text("base: ../nowhere.yaml\n")
+    with pytest.raises(TreeError, match=r"stage2\.yaml:1:7: 'base': no such file"):
+        load_train_config(child)
+    (tmp_path / "stage1.yaml").write_text("base: more/stage2.yaml\n")
+    child.write_text("base: ../stage1.yaml\n")
+    with pytest.raises(TreeError, match=r"a cycle"):
+        load_train_config(child)
 
 
 def test_config_errors_point_at_file_line_and_column(tmp_path) -> None:

@@ -348,22 +348,33 @@ class TrainConfig(BaseModel):
 def load_train_config(path: str | os.PathLike[str], overrides: Mapping[str, Any] | None = None) -> TrainConfig:
     """Read a training config YAML, every problem reported as ``file:line:column: message``.
 
+    A file may start from another: ``base: other.yaml`` (relative to the file) takes that
+    file's settings, and this file's replace them, mappings (``policy``, ``warm_start``,
+    ...) key by key. A problem is reported in the file its value came from.
+
     Args:
-        path: The YAML file (a mapping of :class:`TrainConfig` fields).
+        path: The YAML file (a mapping of :class:`TrainConfig` fields, and ``base``).
         overrides: Top-level fields set on top of the file (e.g. from the command line).
 
     Raises:
         funnels.behaviours.errors.TreeError: With one diagnostic per problem.
     """
-    from funnels.behaviours.errors import Diagnostic, TreeError, display_path
-    from funnels.behaviours.source import read_yaml
+    from funnels.behaviours.errors import Diagnostic, TreeError
 
-    path = Path(path)
-    display = display_path(path)
-    doc = read_yaml(path, display)
-    if not isinstance(doc.value, dict):
-        raise TreeError([Diagnostic(display, doc.line, doc.column, "expected a mapping of training settings")])
-    data = {**doc.plain(), **dict(overrides or {})}
+    layers = _config_layers(Path(path))  # most basic first
+    data: dict[str, Any] = {}
+    for _, doc in layers:
+        data = _merged(data, {k: v for k, v in doc.plain().items() if k != "base"})
+    data.update(overrides or {})
+
+    def where(loc: tuple[Any, ...], msg: str) -> Diagnostic:
+        """In the most specific file that sets the deepest part of ``loc``."""
+        depth = [(_depth(doc, loc), i) for i, (_, doc) in enumerate(layers)]
+        _, i = max(depth)
+        display, doc = layers[i]
+        line, col = doc.at(loc)
+        return Diagnostic(display, line, col, msg)
+
     policy = data.get("policy")
     if isinstance(policy, dict):  # check the policy's own fields first, for exact positions
         opts = {k: v for k, v in policy.items() if k not in ("variant", "category")}
@@ -375,9 +386,8 @@ def load_train_config(path: str | os.PathLike[str], overrides: Mapping[str, Any]
             problems = []
             for err in exc.errors():
                 loc = ("policy", *err["loc"])
-                line, col = doc.at(loc)
                 msg = err["msg"].removeprefix("Value error, ")
-                problems.append(Diagnostic(display, line, col, f"'{'.'.join(map(str, loc))}': {msg}"))
+                problems.append(where(loc, f"'{'.'.join(map(str, loc))}': {msg}"))
             raise TreeError(problems) from None
     try:
         return TrainConfig.model_validate(data)
@@ -385,11 +395,62 @@ def load_train_config(path: str | os.PathLike[str], overrides: Mapping[str, Any]
         problems = []
         for err in exc.errors():
             loc = tuple(err["loc"])
-            line, col = doc.at(loc)
             dotted = ".".join(map(str, loc)) or "(top level)"
             msg = err["msg"].removeprefix("Value error, ")
-            problems.append(Diagnostic(display, line, col, f"'{dotted}': {msg}"))
+            problems.append(where(loc, f"'{dotted}': {msg}"))
         raise TreeError(problems) from None
+
+
+def _config_layers(path: Path) -> list[tuple[str, Any]]:
+    """``(display path, YNode)`` of a training config and the ``base`` files under it, most
+    basic first."""
+    from funnels.behaviours.errors import Diagnostic, TreeError, display_path
+    from funnels.behaviours.source import read_yaml
+
+    layers: list[tuple[str, Any]] = []
+    seen: list[Path] = []
+    while True:
+        display = display_path(path)
+        doc = read_yaml(path, display)
+        if not isinstance(doc.value, dict):
+            raise TreeError([Diagnostic(display, doc.line, doc.column, "expected a mapping of training settings")])
+        layers.insert(0, (display, doc))
+        seen.append(path.resolve())
+        base = doc.value.get("base")
+        if base is None:
+            return layers
+        line, col = doc.at(("base",))
+        if not isinstance(base.value, str) or not base.value:
+            raise TreeError([Diagnostic(display, line, col, f"'base': expected the path of a training config "
+                                                          f"(relative to this file), found {base.plain()!r}")])
+        path = (seen[-1].parent / base.value)
+        if not path.is_file():
+            raise TreeError([Diagnostic(display, line, col, f"'base': no such file {display_path(path)}")])
+        if path.resolve() in seen:
+            raise TreeError([Diagnostic(display, line, col, f"'base': {base.value} is based on this file "
+                                                          "(a cycle)")])
+
+
+def _merged(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """``top`` over ``base``, mappings merged key by key."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _depth(doc: Any, loc: tuple[Any, ...]) -> int:
+    """How many leading parts of ``loc`` exist in ``doc`` (a YNode)."""
+    node, n = doc, 0
+    for part in loc:
+        if isinstance(node.value, dict) and isinstance(part, str) and part in node.value:
+            node = node.value[part]
+        elif isinstance(node.value, list) and isinstance(part, int) and part < len(node.value):
+            node = node.value[part]
+        else:
+            break
+        n += 1
+    return n
 
 
 def dump_train_config(config: TrainConfig, path: str | os.PathLike[str]) -> Path:
@@ -1320,6 +1381,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, help="parallel sim workers on Ray; 0: in this process")
     ap.add_argument("--ray-address", help="join this Ray cluster (default: a local Ray)")
     ap.add_argument("--episodes", type=int, help="override the config's total episodes")
+    ap.add_argument("--seed", type=int, help="override the config's seed (which shirts, which draws)")
     ap.add_argument("--max-episodes", type=int, help="stop after this many episodes in this call")
     ap.add_argument("--time-limit", type=float, help="stop dispatching episodes after this many seconds")
     ap.add_argument("--no-resume", action="store_true", help="refuse to continue an existing checkpoint")
@@ -1327,7 +1389,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="a new run starts from this checkpoint's weights (fresh optimiser, replay and counters)")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     args = ap.parse_args(argv)
-    overrides = {} if args.episodes is None else {"episodes": args.episodes}
+    overrides = {k: v for k, v in (("episodes", args.episodes), ("seed", args.seed)) if v is not None}
     try:
         config = load_train_config(args.config, overrides) if args.config else TrainConfig(**overrides)
         summary = train(config, args.out, resume=not args.no_resume, ray_address=args.ray_address,
