@@ -359,6 +359,7 @@ def detector_list(text: str) -> str:
 def policy_arg(text: str) -> str:
     """``--policy expert|value_maps:CHECKPOINT``, checked before any work starts (an argparse
     type: a typo is one line now, not a broken row after the task's reference fold)."""
+    from funnels.skills import resolve_checkpoint_path
     from funnels.skills.policies import policy_names
 
     name, colon, arg = text.partition(":")
@@ -366,8 +367,8 @@ def policy_arg(text: str) -> str:
     if name not in known:
         raise argparse.ArgumentTypeError(f"expected one of {', '.join(known)} (value_maps:CHECKPOINT for a "
                                          f"trained policy), got {text!r}")
-    if name == "value_maps" and arg and not Path(arg).is_file():
-        raise argparse.ArgumentTypeError(f"{text!r}: checkpoint {arg} not found")
+    if name == "value_maps" and arg and not resolve_checkpoint_path(arg).is_file():
+        raise argparse.ArgumentTypeError(f"{text!r}: checkpoint {arg} not found (nor a shipped one of that name)")
     if name != "value_maps" and colon:
         raise argparse.ArgumentTypeError(f"{text!r}: policy '{name}' takes no checkpoint")
     return text

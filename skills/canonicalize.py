@@ -19,7 +19,7 @@ from funnels.behaviours.registry import Input, Output, register
 from funnels.perception.metrics import iou
 from funnels.robots.base import Action, Fling, MotionStatus, Observation, PickPlace, Pose2D
 from funnels.skills.measure import goal_mask, measure, observed_mask
-from funnels.skills.policies import PolicySpecError, make_policy, policy_names
+from funnels.skills.policies import PolicySpecError, check_policy, make_policy, policy_names
 
 
 class Target(BaseModel):
@@ -66,6 +66,10 @@ class CanonicalizeParams(BaseModel):
         name = value if isinstance(value, str) else next(iter(value), None) if len(value) == 1 else None
         if name not in policy_names():
             raise ValueError(f"a policy name ({', '.join(policy_names())}) or {{name: {{options}}}}")
+        try:
+            check_policy(value)  # bad options at the tree's line, not when the run reaches the node
+        except PolicySpecError as exc:
+            raise ValueError(f"valid options ({exc})") from None
         return value
 
 

@@ -23,6 +23,8 @@ from typing import Any, Callable, Iterator, Literal, Sequence
 
 import numpy as np
 
+from funnels.skills import resolve_checkpoint_path
+
 COLUMNS = ("r_unf", "r_a", "r_c", "iou", "coverage")
 
 FUNNEL_TREE = """
@@ -165,9 +167,9 @@ def run_key(tasks: str, episode: dict[str, Any]) -> dict[str, Any]:
            "episode": json.loads(json.dumps(settings, sort_keys=True, default=repr)), "code": code_version()}
     checkpoint = policy_checkpoint(episode.get("policy"))
     if checkpoint is not None:  # a checkpoint trained again at the same path is another run
-        if not Path(checkpoint).is_file():
+        if not resolve_checkpoint_path(checkpoint).is_file():
             raise ValueError(f"policy checkpoint {checkpoint}: no such file")
-        key["checkpoint"] = hashlib.sha1(Path(checkpoint).read_bytes()).hexdigest()
+        key["checkpoint"] = hashlib.sha1(resolve_checkpoint_path(checkpoint).read_bytes()).hexdigest()
     return key
 
 
@@ -179,7 +181,7 @@ def for_workers(episode: dict[str, Any]) -> dict[str, Any]:
     if checkpoint is None:
         return episode
     (name, options), = episode["policy"].items()
-    return {**episode, "policy": {name: {**options, "checkpoint": str(Path(checkpoint).resolve())}}}
+    return {**episode, "policy": {name: {**options, "checkpoint": str(resolve_checkpoint_path(checkpoint).resolve())}}}
 
 
 def policy_checkpoint(policy: Any) -> str | None:

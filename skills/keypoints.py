@@ -56,10 +56,9 @@ from funnels.perception.keypoint_model import (
     snap_to_mask,
 )
 from funnels.robots.base import CameraModel, Observation, PrivilegedStateMissing, require_truth
+from funnels.skills import CHECKPOINTS, resolve_checkpoint_path
 from funnels.skills.measure import observed_mask
 
-CHECKPOINTS = Path(__file__).parent / "checkpoints"
-"""Where the shipped checkpoints live (``keypoints_{category}.pt``)."""
 
 Detector = Literal["template", "learned", "truth"]
 
@@ -72,13 +71,7 @@ def default_checkpoint(category: str) -> Path:
 def resolve_checkpoint(path: str | None, category: str) -> Path:
     """``path`` as given (relative to the working directory), else in the shipped
     checkpoints folder; None: the category's shipped checkpoint."""
-    if path is None:
-        return default_checkpoint(category)
-    p = Path(path).expanduser()
-    if p.is_file() or p.is_absolute():
-        return p
-    shipped = CHECKPOINTS / p
-    return shipped if shipped.is_file() else p
+    return default_checkpoint(category) if path is None else resolve_checkpoint_path(path)
 
 
 def detect_keypoints(

@@ -272,6 +272,27 @@ def test_unknown_policy_is_a_tree_error(tmp_path: Path) -> None:
         load_tree(path)
 
 
+def test_bad_policy_options_are_a_tree_error_at_their_line(tmp_path: Path, monkeypatch) -> None:
+    """A typo in a learned policy's options is found when the tree loads (`funnels
+    validate`), on one line, not when the run reaches the node; a shipped checkpoint is
+    found by its name from any directory."""
+    from funnels.behaviours.errors import TreeError
+
+    head = "name: t\nroot:\n  sequence:\n    - wait: {seconds: 0}\n    - canonicalize_align:\n"
+    cases = [("{value_maps: {checkpoint: funnel_shirt.pt, alfa: 0.3}}", "unknown option 'alfa'"),
+             ("{value_maps: {checkpoint: funnel_shirt.pt, alpha: 2}}", "alpha: Input should be less than or equal to 1, found 2"),
+             ("{value_maps: {checkpoint: nowhere.pt}}", "checkpoint nowhere.pt: no such file"),
+             ("{value_maps: {variant: compact, resolution: 60}}", "resolution 60 is not divisible by 16"),
+             ("{expert: {no_such_option: 1}}", "policy 'expert': got an unexpected keyword argument 'no_such_option'")]
+    monkeypatch.chdir(tmp_path)  # not the repository: the shipped checkpoint by name
+    for policy, said in cases:
+        path = tree(tmp_path, head + f"        policy: {policy}\n")
+        with pytest.raises(TreeError, match=r"t\.yaml:6:17: 'canonicalize_align\.policy'") as err:
+            load_tree(path)
+        assert said in str(err.value) and "\n" not in str(err.value).strip(), str(err.value)
+    load_tree(tree(tmp_path, head + "        policy: {value_maps: {checkpoint: funnel_shirt.pt, alpha: 0.4}}\n"))
+
+
 def test_a_funnel_evaluation_stopped_half_way_goes_on_where_it_stopped(tmp_path: Path, monkeypatch, capsys) -> None:
     """`funnels eval funnel --out DIR --resume` (and bench/funnel_table.py): the episodes
     are saved as each finishes, so Ctrl-C keeps them; a resumed run runs only the others,

@@ -7,6 +7,7 @@ registered factory, the mapping is its options.
 from __future__ import annotations
 
 import importlib
+import inspect
 from typing import Any, Callable, Protocol, Sequence
 
 from funnels.robots.base import Action, Observation, Pose2D
@@ -46,8 +47,8 @@ def policy_names() -> list[str]:
     return sorted(_POLICIES)
 
 
-def make_policy(spec: str | dict[str, Any]) -> Policy:
-    """Build a policy from its tree spec (a name, or ``{name: {options}}``)."""
+def _factory(spec: str | dict[str, Any]) -> tuple[str, Callable[..., Policy], Any]:
+    """(name, factory, options) of a tree's policy spec."""
     if isinstance(spec, str):
         name, options = spec, {}
     elif isinstance(spec, dict) and len(spec) == 1:
@@ -58,7 +59,27 @@ def make_policy(spec: str | dict[str, Any]) -> Policy:
     if name not in _POLICIES:
         raise PolicySpecError(f"unknown policy '{name}' (known: {', '.join(policy_names())})")
     module, _, attr = _POLICIES[name].partition(":")
-    factory: Callable[..., Policy] = getattr(importlib.import_module(module), attr)
+    return name, getattr(importlib.import_module(module), attr), options
+
+
+def check_policy(spec: str | dict[str, Any]) -> None:
+    """Refuse a spec :func:`make_policy` would refuse, without building the policy (no
+    checkpoint read): for a tree's load and ``funnels validate``."""
+    name, factory, options = _factory(spec)
+    if hasattr(factory, "check_options"):
+        factory.check_options(options)  # type: ignore[attr-defined]
+        return
+    if not isinstance(options, dict):
+        raise PolicySpecError(f"policy '{name}': expected a mapping of options, found {options!r}")
+    try:
+        inspect.signature(factory).bind(**options)
+    except TypeError as exc:
+        raise PolicySpecError(f"policy '{name}': {exc}") from None
+
+
+def make_policy(spec: str | dict[str, Any]) -> Policy:
+    """Build a policy from its tree spec (a name, or ``{name: {options}}``)."""
+    name, factory, options = _factory(spec)
     if hasattr(factory, "from_options"):
         return factory.from_options(options)  # type: ignore[attr-defined]
     try:

@@ -64,12 +64,12 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Literal, Mapping, Sequence
+from typing import Annotated, Any, Callable, Literal, Mapping, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 from torch import nn
 
 from funnels.perception.views import (
@@ -801,6 +801,84 @@ def _target_frame(observation: Observation, target: Pose2D | Sequence[float] | N
     return np.array([uv[0, 1], uv[0, 0]]), angle
 
 
+ACTING_OPTIONS = ("refused_radius", "max_checks")
+VARIANTS: dict[str, Callable[..., ValueMapConfig]] = {
+    "paper": ValueMapConfig.paper, "compact": ValueMapConfig.compact, "implementation": ValueMapConfig.implementation}
+
+
+@dataclass
+class _Options:
+    """A tree's value_maps options, checked (see :meth:`ValueMapPolicy.from_options`)."""
+
+    checkpoint: Path | None
+    device: str
+    acting: dict[str, Any]
+    fields: dict[str, Any]  # ValueMapConfig overrides
+    config: ValueMapConfig | None  # built from a variant; None: the checkpoint's (or compact)
+
+    @property
+    def overrides_checkpoint(self) -> bool:
+        return self.config is None and self.checkpoint is not None and bool(self.fields)
+
+
+def _parse_options(options: Mapping[str, Any] | None) -> _Options:
+    from funnels.skills import resolve_checkpoint_path
+    from funnels.skills.policies import PolicySpecError
+
+    def refuse(msg: str) -> PolicySpecError:
+        return PolicySpecError(f"policy 'value_maps': {msg}")
+
+    if options is not None and not isinstance(options, Mapping):
+        raise refuse(f"expected a mapping of options, found {options!r}")
+    opts = dict(options or {})
+    checkpoint, device = opts.pop("checkpoint", None), opts.pop("device", "cpu")
+    acting = {k: opts.pop(k) for k in ACTING_OPTIONS if k in opts}
+    for k, v in acting.items():
+        kinds = (int,) if k == "max_checks" else (int, float)
+        if isinstance(v, bool) or not isinstance(v, kinds) or v < 0:
+            what = "a whole number" if k == "max_checks" else "a number"
+            raise refuse(f"{k} must be {what} >= 0, found {v!r}")
+    variant = opts.pop("variant", None)
+    if variant is not None and variant not in VARIANTS:
+        raise refuse(f"unknown variant {variant!r} (known: {', '.join(VARIANTS)})")
+    unknown = [k for k in opts if k not in ValueMapConfig.model_fields]
+    if unknown:
+        known = ", ".join(["checkpoint", "variant", "device", *ACTING_OPTIONS, "or a ValueMapConfig field"])
+        raise refuse(f"unknown option {unknown[0]!r} (known: {known})")
+    if checkpoint is not None:
+        if not isinstance(checkpoint, (str, os.PathLike)) or not str(checkpoint):
+            raise refuse(f"checkpoint must be a file path, found {checkpoint!r}")
+        checkpoint = resolve_checkpoint_path(checkpoint)
+        if not checkpoint.is_file():
+            raise refuse(f"checkpoint {checkpoint}: no such file (nor a shipped one of that name)")
+    config = None
+    if variant is not None or (opts and checkpoint is None):
+        try:
+            config = VARIANTS[variant or "paper"](**opts)
+        except ValidationError as exc:
+            raise refuse(_one_line(exc)) from None
+    for k, v in opts.items() if config is None else ():
+        # Over the checkpoint's stored config, read later: each value checked alone here.
+        info = ValueMapConfig.model_fields[k]
+        try:
+            kind = Annotated[(info.annotation, *info.metadata)] if info.metadata else info.annotation
+            TypeAdapter(kind).validate_python(v)
+        except ValidationError as exc:
+            raise refuse(_one_line(exc, prefix=k)) from None
+    return _Options(checkpoint, str(device), acting, opts, config)
+
+
+def _one_line(exc: ValidationError, prefix: str = "") -> str:
+    """A pydantic error as one line: ``field: message, found X`` per problem."""
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(x) for x in (prefix, *err["loc"]) if x != "")
+        found = f", found {err['input']!r}" if "input" in err and not isinstance(err["input"], dict) else ""
+        msg = err["msg"].removeprefix("Value error, ")
+        parts.append(f"{loc}: {msg}{found}" if loc else msg)
+    return "; ".join(parts)
+
+
 class ValueMapPolicy:
     """The learned funnel policy: ``act(observation, target) -> Fling | PickPlace``.
 
@@ -862,40 +940,34 @@ class ValueMapPolicy:
     def from_options(cls, options: Mapping[str, Any]) -> ValueMapPolicy:
         """Build from a tree's ``{value_maps: {...}}`` options.
 
-        Keys: ``checkpoint``, ``variant`` ("paper", "compact", "implementation"),
+        Keys: ``checkpoint`` (a path, or the name of a shipped one such as
+        ``funnel_shirt.pt``), ``variant`` ("paper", "compact", "implementation"),
         ``device``, ``refused_radius``, ``max_checks``, and any :class:`ValueMapConfig`
         field as an override: of the checkpoint's own settings when there is a
         checkpoint and no ``variant`` (e.g. ``alpha`` or ``fling_place``; its network and
         views must stay as trained), else of the variant's preset.
+
+        Raises:
+            PolicySpecError: One line saying which option is wrong and what it found.
         """
         from funnels.skills.policies import PolicySpecError
 
-        opts = dict(options or {})
-        checkpoint, device = opts.pop("checkpoint", None), opts.pop("device", "cpu")
-        acting = {k: opts.pop(k) for k in ("refused_radius", "max_checks") if k in opts}
-        for k, v in acting.items():
-            kinds = (int,) if k == "max_checks" else (int, float)
-            if isinstance(v, bool) or not isinstance(v, kinds) or v < 0:
-                what = "a whole number" if k == "max_checks" else "a number"
-                raise PolicySpecError(f"policy 'value_maps': {k} must be {what} >= 0, found {v!r}")
-        variant = opts.pop("variant", None)
+        o = _parse_options(options)
         try:
-            if variant is None and not opts:
-                config = None  # the checkpoint's, or the compact preset
-            elif variant is None and checkpoint is not None:  # over the checkpoint's own, read once
-                return cls(None, checkpoint, device=device, overrides=opts, **acting)
-            else:
-                presets = {"paper": ValueMapConfig.paper, "compact": ValueMapConfig.compact,
-                           "implementation": ValueMapConfig.implementation}
-                if variant is not None and variant not in presets:
-                    raise PolicySpecError(f"policy 'value_maps': unknown variant '{variant}' "
-                                          f"(known: {', '.join(presets)})")
-                config = presets[variant or "paper"](**opts)
-            return cls(config, checkpoint, device=device, **acting)
+            if o.overrides_checkpoint:  # over the checkpoint's own, read once
+                return cls(None, o.checkpoint, device=o.device, overrides=o.fields, **o.acting)
+            return cls(o.config, o.checkpoint, device=o.device, **o.acting)
         except ValidationError as exc:
-            raise PolicySpecError(f"policy 'value_maps': {exc}") from None
+            raise PolicySpecError(f"policy 'value_maps': {_one_line(exc)}") from None
         except CheckpointError as exc:
             raise PolicySpecError(f"policy 'value_maps': {exc}") from None
+
+    @classmethod
+    def check_options(cls, options: Mapping[str, Any]) -> None:
+        """What :meth:`from_options` refuses short of reading the checkpoint (a tree's
+        load and ``funnels validate``): unknown options, bad values, an unknown variant, a
+        checkpoint file that is not there. Raises :class:`PolicySpecError`."""
+        _parse_options(options)
 
     def set_model(self, model: FactorisedValueNet) -> None:
         """Use ``model`` (e.g. after a training step) and rebuild the fused inference copy."""
