@@ -76,13 +76,12 @@ def episode(job: tuple[str, str, int, str, int]) -> dict:
     config = training.load_train_config(config_path)
     config = config.model_copy(update={"policy": {**config.policy, **overrides}})
     mapped = MODES[mode]
-    original = training.expert_choice
 
     def choice(expert, policy, obs, target, **kw):
         # The expert's own action first; mapped (the warm start's) when its primitive is.
-        own = original(expert, policy, obs, target, **{**kw, "execute": "expert"})
+        own = training.expert_choice(expert, policy, obs, target, **{**kw, "execute": "expert"})
         if type(own.action).__name__ in mapped:
-            return original(expert, policy, obs, target, **{**kw, "execute": "mapped"})
+            return training.expert_choice(expert, policy, obs, target, **{**kw, "execute": "mapped"})
         if mode == "re-aimed flings" and type(own.action).__name__ == "Fling":
             fling = training.policy_side_fling(expert, obs, target, own.action)
             cfg = policy.config
@@ -92,17 +91,6 @@ def episode(job: tuple[str, str, int, str, int]) -> dict:
             return dataclasses.replace(own, action=fling)
         return own
 
-    training.expert_choice = choice
-    ious: list[float] = []
-    run_motion = training.run_motion
-
-    def motion(backend, action, **kw):
-        ok, reason = run_motion(backend, action, **kw)
-        if ok:
-            ious.append(training._mask_iou(backend.observe(), target))
-        return ok, reason
-
-    training.run_motion = motion
     backend = training.make_sim(config)
     try:
         task = load_tasks(tasks_path)[index]
@@ -112,8 +100,9 @@ def episode(job: tuple[str, str, int, str, int]) -> dict:
         stats = training.collect_episode(
             backend, policy, (0.0, 0.0), steps=steps, task=task, episode=index, target=target,
             expert=ExpertPolicy(), expert_execute="mapped", max_refusals=config.max_refusals,
-            delta_scale=config.delta_reward_scale, alpha=config.alpha_rewards, tau=config.tau)
-        return dict(variant=spec, index=index, start=stats.start_iou, ious=ious, final=stats.final_iou,
+            delta_scale=config.delta_reward_scale, alpha=config.alpha_rewards, tau=config.tau,
+            choose_expert=choice)
+        return dict(variant=spec, index=index, start=stats.start_iou, ious=stats.step_ious, final=stats.final_iou,
                     refusals=stats.refusals, unmapped=stats.unmapped, error=stats.error,
                     map_error=float(np.mean(stats.map_errors)) if stats.map_errors else None,
                     wall=time.monotonic() - t0)

@@ -408,7 +408,15 @@ class _FlatClothBackend:
 def test_a_warm_start_episode_runs_the_experts_recentring_drag_and_goes_on() -> None:
     backend = _FlatClothBackend()
     policy = ValueMapPolicy(ValueMapConfig.compact(search="full"))
-    stats = training.collect_episode(backend, policy, (0.0, 0.0), steps=2, expert=_DragThenPickPlace())
+    asked: list[str] = []
+
+    def choose(*args, execute, **kw):  # a bench's variant of the expert's choice (bench/mapped_expert.py)
+        asked.append(execute)
+        return training.expert_choice(*args, execute=execute, **kw)
+
+    stats = training.collect_episode(backend, policy, (0.0, 0.0), steps=2, expert=_DragThenPickPlace(),
+                                     choose_expert=choose)
+    assert asked == ["mapped", "mapped"]
     assert stats.error == "" and stats.refusals == 0, stats.error
     assert [type(a).__name__ for a in backend.started] == ["DualPickPlace", "PickPlace"]  # the drag ran as it was
     assert stats.unmapped == 1  # and taught nothing
@@ -432,6 +440,7 @@ def test_refused_actions_are_stored_with_the_refusal_target_when_asked(refusal_t
     stats = training.collect_episode(backend, policy, (0.0, 0.0), steps=2, refusal_target=refusal_target)
     assert stats.error == "" and stats.refusals == 1 and len(backend.started) == 3
     assert [t.source for t in stats.executed] == ["greedy", "greedy"]  # two steps ran
+    assert len(stats.step_ious) == 2 and stats.step_ious[-1] == stats.final_iou  # one per executed action
     refused = [t for t in stats.transitions if t.source == "refused"]
     if refusal_target is None:
         assert refused == []  # the paper's loop: a refusal teaches nothing

@@ -741,6 +741,7 @@ class EpisodeStats:
         error: Why it ended early ("" when it ran all its steps).
         map_errors: Expert demonstrations' view-pixel mapping errors.
         unmapped: Expert actions run without a transition (recentring drags).
+        step_ious: Mask IoU after each executed action, in order.
     """
 
     episode: int
@@ -756,6 +757,7 @@ class EpisodeStats:
     error: str = ""
     map_errors: list[float] = field(default_factory=list)
     unmapped: int = 0
+    step_ious: list[float] = field(default_factory=list)
 
     @property
     def executed(self) -> list[Transition]:
@@ -786,7 +788,8 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
                     reachable: Callable[[np.ndarray], np.ndarray] | None = None,
                     delta_scale: float = DELTA_REWARD_SCALE, alpha: float = 0.6, tau: float = PAPER_TAU,
                     max_refusals: int = 3, refusal_target: float | None = None,
-                    sink: list[Transition] | None = None) -> EpisodeStats:
+                    sink: list[Transition] | None = None,
+                    choose_expert: Callable[..., Any] | None = None) -> EpisodeStats:
     """One training episode of ``steps`` executed actions; rewards from the sim's truth.
 
     Args:
@@ -810,6 +813,8 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
             both terms (source "refused"); None: refusals store nothing.
         sink: Transitions are also appended here as they happen (so an interrupted
             episode's finished steps are not lost).
+        choose_expert: In place of :func:`expert_choice` (same arguments), e.g. a bench's
+            variant of what the expert's episodes execute.
 
     Returns:
         The :class:`EpisodeStats`.
@@ -846,8 +851,9 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
     while step < steps:
         try:
             if expert is not None:
-                choice = expert_choice(expert, policy, obs, target, refused=refused, execute=expert_execute,
-                                       exclude=exclude, feasible=getattr(backend, "check", None))
+                choice = (choose_expert or expert_choice)(expert, policy, obs, target, refused=refused,
+                                                          execute=expert_execute, exclude=exclude,
+                                                          feasible=getattr(backend, "check", None))
             else:
                 choice = choose_action(policy, obs, target, epsilon, rng, exclude=exclude, reachable=reachable)
         except ValueError as exc:
@@ -873,6 +879,7 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
         exclude.clear()
         obs = backend.observe()
         after = state_rewards(obs, target, alpha=alpha, tau=tau)
+        stats.step_ious.append(_mask_iou(obs, target))
         d = delta_rewards(before, after, delta_scale)
         before = after
         step += 1
