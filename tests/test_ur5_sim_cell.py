@@ -64,13 +64,6 @@ def test_pick_place_through_the_ur5_backend_moves_the_simulated_cloth(tmp_path: 
         sim.close()
 
 
-def sleeve_pick_place(cell: SimulatedCellBackend, sim: SimBackend) -> PickPlace:
-    """The left sleeve end 0.1 m outwards and 0.1 m up the table."""
-    pick = cell.observe().truth["vertices"][sim.garment.keypoints["left_sleeve"]]
-    return PickPlace(pick=tuple(float(c) for c in pick),
-                     place=(float(pick[0]) - 0.1, float(pick[1]) + 0.1, 0.0), lift=0.1)
-
-
 def test_cloth_off_the_table_in_the_cell_puts_it_back_where_the_action_found_it(tmp_path: Path) -> None:
     """As on the sim backend: the states the monitor kept while the cloth slid hang past
     the edge already, so the action is undone whole."""
@@ -78,35 +71,15 @@ def test_cloth_off_the_table_in_the_cell_puts_it_back_where_the_action_found_it(
     cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
     try:
         cell.reset()
-        m = cell.start(sleeve_pick_place(cell, sim))
+        pick = cell.observe().truth["vertices"][sim.garment.keypoints["left_sleeve"]]
+        m = cell.start(PickPlace(pick=tuple(float(c) for c in pick),
+                                 place=(float(pick[0]) - 0.1, float(pick[1]) + 0.1, 0.0), lift=0.1))
         assert m.status is MotionStatus.RUNNING, m.reason
         start = slide_off_the_table(sim)
         assert run(m) is MotionStatus.FAILURE
         assert "left the table" in m.reason and "put back where the action found it" in m.reason, m.reason
         np.testing.assert_allclose(sim.world.vertices(), start, atol=1e-5)
         np.testing.assert_allclose(sim.monitor.last_good, start, atol=1e-5)
-        assert not sim.world.holding()
-    finally:
-        cell.close()
-        sim.close()
-
-
-def test_blow_up_while_holding_in_the_cell_puts_the_cloth_back_where_the_action_found_it(tmp_path: Path) -> None:
-    """As on the sim backend: the refused action is undone whole, not left mid-lift."""
-    sim = SimBackend(kind="canonical", seed=1, vertex_budget=240)
-    cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
-    try:
-        cell.reset()
-        m = cell.start(sleeve_pick_place(cell, sim))
-        start = m.start_positions.copy()
-        while cell.grasps == 0 or np.allclose(sim.monitor.last_good, start, atol=1e-3):  # lifting
-            assert m.poll() is MotionStatus.RUNNING, m.reason
-        bad = sim.world.vertices()
-        bad[5] += (0.0, 0.0, 3.0)
-        sim.world.set_vertices(bad)
-        assert run(m) is MotionStatus.FAILURE
-        assert "blew up" in m.reason and "put back where the action found it" in m.reason, m.reason
-        np.testing.assert_allclose(sim.world.vertices(), start, atol=1e-5)
         assert not sim.world.holding()
     finally:
         cell.close()

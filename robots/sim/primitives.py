@@ -70,9 +70,8 @@ class FaultLimits:
             this many times at most; before the release a blow-up fails the motion. An
             iron stroke, which never touches the cloth in this sim, is forgiven the same. Cloth
             that leaves the table always fails it (a fold that dragged the shirt off the
-            table, restored to a state already sliding off, was measured as a fold). A
-            failed motion that had grasped the cloth puts it back where it started; one
-            that had not (the state blew up on its own) restores the last good state.
+            table, restored to a state already sliding off, was measured as a fold), and
+            goes back to where the motion started.
     """
 
     max_speed: float = 15.0
@@ -313,15 +312,17 @@ class SimMotion:
                 self.recovered.append(f"{fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)})")
                 self._release_recoveries += 1
                 b.restore_last_good()
-            elif fault and (not fault.blew_up or self._touched):
-                # The action undone whole. Cloth sliding off the table: the last good state
-                # is already at the edge and every later action failed at its first step
-                # (fold_pants, 3 refusals, measured). A blow-up of grasped cloth: its last
-                # good state (mid-air in a lift or swing) may hold the stress that blew up.
+            elif fault and not fault.blew_up:
+                # Cloth sliding off the table: the last good state is already at the edge
+                # and every later action failed at its first step (fold_pants, 3 refusals,
+                # measured), so the refused action is undone whole. A blow-up is not
+                # (session 41 tried it: a state with an edge caught near the stretch limit
+                # then crept past it in every later action's lift; from the last good
+                # state, stuck_growth lets the next one start; docs/results.md).
                 self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
                            "the cloth put back where the action found it", to=self.start_positions)
                 return True
-            elif fault:  # before any grasp: the state's own, so the one just before it
+            elif fault:
                 self._fail(f"{self.name}: {fault} at t={self.t:.2f} s ({self.plan.phase_at(self.t)}); "
                            "restored the last good state")
                 return True

@@ -102,11 +102,7 @@ class _CellMotion:
         elif fault:
             self.inner.cancel()
             cell.stop_all()
-            undone = "the cloth put back where the action found it"
-            if fault.blew_up and cell.grasps > self._grasps_before:
-                cell.sim.restore_state(self.start_positions)  # as the sim backend's motions
-            elif fault.blew_up:
-                undone = "restored the last good state"
+            undone = "restored the last good state" if fault.blew_up else "the cloth put back where the action found it"
             return self._end(MotionStatus.FAILURE, f"{fault}; {undone}")
         status = self.inner.poll()
         if status is MotionStatus.RUNNING:

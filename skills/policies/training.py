@@ -861,8 +861,8 @@ def collect_episode(backend: Any, policy: ValueMapPolicy, epsilon: tuple[float, 
             break
         ok, reason = run_motion(backend, choice.action)
         if not ok:
-            # A refused action moved nothing; a fault mid-motion put the cloth back at the
-            # action's start (before any grasp: its last good state): measure again.
+            # A refused action moved nothing; a fault mid-motion restored the last good
+            # state (or, off the table, the action's start): measure again either way.
             obs = backend.observe()
             before = state_rewards(obs, target, alpha=alpha, tau=tau)
             stats.refusals += 1
