@@ -508,6 +508,18 @@ def test_a_config_starts_from_its_base_and_errors_name_the_file_they_are_in(tmp_
         load_train_config(child)
 
 
+def test_a_config_device_is_checked_when_read_and_a_missing_gpu_when_training_starts(tmp_path) -> None:
+    path = tmp_path / "gpu.yaml"
+    path.write_text("category: shirt\ndevice: tpu9\n")
+    with pytest.raises(TreeError, match=r"gpu\.yaml:2:9: 'device': expected auto, cpu, cuda or cuda:N, found 'tpu9'"):
+        load_train_config(path)
+    if not torch.cuda.is_available():
+        path.write_text("category: shirt\ndevice: cuda\n")
+        with pytest.raises(training.TrainingError, match="config device: device 'cuda': torch sees no GPU here"):
+            training.train(load_train_config(path), tmp_path / "run")
+        assert not (tmp_path / "run").exists()  # refused before anything was written
+
+
 def test_config_errors_point_at_file_line_and_column(tmp_path) -> None:
     path = tmp_path / "bad.yaml"
     path.write_text("category: shirt\nepisodes: 10\nlr: -1\npolicy:\n  variant: compact\n  alpha: 2\n")

@@ -17,7 +17,7 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 from funnels.robots.base import CameraModel, Fling, Observation, PickPlace, Pose2D  # noqa: E402
-from funnels.skills.policies import PolicySpecError, make_policy  # noqa: E402
+from funnels.skills.policies import PolicySpecError, check_policy, make_policy  # noqa: E402
 from funnels.skills.policies.value_maps import (  # noqa: E402
     PRIMITIVES,
     CheckpointError,
@@ -453,6 +453,14 @@ def test_policy_options_from_a_tree() -> None:
         make_policy({"value_maps": {"variant": "huge"}})
     with pytest.raises(PolicySpecError, match="resolution"):
         make_policy({"value_maps": {"variant": "compact", "resolution": 60}})
+    assert make_policy({"value_maps": {"variant": "compact", "device": "auto"}}).device.type == (
+        "cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(PolicySpecError, match="device must be auto, cpu, cuda or cuda:N, found 'tpu9'"):
+        make_policy({"value_maps": {"device": "tpu9"}})
+    if not torch.cuda.is_available():  # a tree naming the robot PC's GPU, run on a laptop
+        check_policy({"value_maps": {"device": "cuda"}})  # spelt right: the tree loads
+        with pytest.raises(PolicySpecError, match="device 'cuda': torch sees no GPU here"):
+            make_policy({"value_maps": {"device": "cuda"}})
     pol = make_policy({"value_maps": {"refused_radius": 0.08, "max_checks": 2}})
     assert (pol.refused_radius, pol.max_checks, pol.config.variant) == (0.08, 2, "compact")
     with pytest.raises(PolicySpecError, match="max_checks must be a whole number >= 0, found 2.5"):

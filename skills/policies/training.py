@@ -111,6 +111,7 @@ from funnels.skills.policies.value_maps import (
     lift_view_pixels,
     load_checkpoint,
     margin_loss,
+    resolve_device,
     save_checkpoint,
     select_action,
     static_valid_masks,
@@ -302,6 +303,16 @@ class TrainConfig(BaseModel):
     device: str = "auto"
     threads: int | None = Field(None, ge=1)
     seed: int = 0
+
+    @field_validator("device")
+    @classmethod
+    def _device_spelling(cls, value: str) -> str:
+        if value != "auto":  # the spelling only: a config written on a laptop may name a GPU
+            try:
+                torch.device(value)
+            except RuntimeError:
+                raise ValueError(f"expected auto, cpu, cuda or cuda:N, found {value!r}") from None
+        return value
 
     @field_validator("category")
     @classmethod
@@ -989,10 +1000,8 @@ class Collector:
 
 # ======================================================================== learner
 def pick_device(name: str = "auto") -> torch.device:
-    """"auto": the first GPU when there is one, else the CPU."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    """"auto": the first GPU when there is one, else the CPU (:func:`resolve_device`)."""
+    return resolve_device(name)
 
 
 class Learner:
@@ -1148,12 +1157,15 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
             ``resume=False`` with a checkpoint present.
     """
     out = Path(out_dir)
+    try:
+        device = pick_device(config.device)
+    except ValueError as exc:  # a GPU asked for where there is none
+        raise TrainingError(f"config device: {exc}") from None
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / CHECKPOINT_NAME
     vcfg = config.value_map_config()
     if config.threads:
         torch.set_num_threads(config.threads)
-    device = pick_device(config.device)
     counters = _Counters()
     sample_rng = np.random.default_rng([config.seed, 29])
     optimizer_state = None

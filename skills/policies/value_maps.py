@@ -802,6 +802,27 @@ def _target_frame(observation: Observation, target: Pose2D | Sequence[float] | N
 
 
 ACTING_OPTIONS = ("refused_radius", "max_checks")
+
+
+def resolve_device(name: str | torch.device = "auto") -> torch.device:
+    """A torch device from a tree's or config's ``device``: "auto" (the first GPU when
+    there is one, else the CPU), "cpu", "cuda", "cuda:N", ...
+
+    Raises:
+        ValueError: An unknown device, or a GPU asked for where torch sees none.
+    """
+    if isinstance(name, torch.device):
+        device = name
+    elif name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    else:
+        try:
+            device = torch.device(str(name))
+        except RuntimeError:
+            raise ValueError(f"device must be auto, cpu, cuda or cuda:N, found {name!r}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {str(name)!r}: torch sees no GPU here (use auto or cpu)")
+    return device
 VARIANTS: dict[str, Callable[..., ValueMapConfig]] = {
     "paper": ValueMapConfig.paper, "compact": ValueMapConfig.compact, "implementation": ValueMapConfig.implementation}
 
@@ -832,6 +853,13 @@ def _parse_options(options: Mapping[str, Any] | None) -> _Options:
         raise refuse(f"expected a mapping of options, found {options!r}")
     opts = dict(options or {})
     checkpoint, device = opts.pop("checkpoint", None), opts.pop("device", "cpu")
+    if isinstance(device, bool) or not isinstance(device, str) or not device:
+        raise refuse(f"device must be auto, cpu, cuda or cuda:N, found {device!r}")
+    if device != "auto":
+        try:
+            torch.device(device)  # the spelling only: a tree checked on a laptop may name the robot PC's GPU
+        except RuntimeError:
+            raise refuse(f"device must be auto, cpu, cuda or cuda:N, found {device!r}") from None
     acting = {k: opts.pop(k) for k in ACTING_OPTIONS if k in opts}
     for k, v in acting.items():
         kinds = (int,) if k == "max_checks" else (int, float)
@@ -893,7 +921,8 @@ class ValueMapPolicy:
         reachable: ``reachable(points (N, 3)) -> (N,) bool`` in the table frame; every
             action point must pass (default: all reachable). E.g. a wrapper around
             ``funnels.robots.kinematics.DualArm.reachable``.
-        device: Torch device for the network.
+        device: Torch device for the network ("auto": the GPU when there is one; see
+            :func:`resolve_device`).
         seed: Initialisation seed when there is no checkpoint.
         refused_radius: No action is offered with its grasps (a pick&place: its pick)
             this close (m) to those of one refused on the cloth as it lies now, or passed
@@ -918,7 +947,7 @@ class ValueMapPolicy:
                  *, reachable: Reachability | None = None, device: str | torch.device = "cpu",
                  seed: int = 0, refused_radius: float = 0.05, max_checks: int = 8,
                  overrides: Mapping[str, Any] | None = None) -> None:
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
         self.refused_radius, self.max_checks = float(refused_radius), int(max_checks)
         if checkpoint is not None:
             loaded = load_checkpoint(checkpoint, config, map_location=self.device, overrides=overrides)
@@ -959,7 +988,7 @@ class ValueMapPolicy:
             return cls(o.config, o.checkpoint, device=o.device, **o.acting)
         except ValidationError as exc:
             raise PolicySpecError(f"policy 'value_maps': {_one_line(exc)}") from None
-        except CheckpointError as exc:
+        except (CheckpointError, ValueError) as exc:  # ValueError: the device (resolve_device)
             raise PolicySpecError(f"policy 'value_maps': {exc}") from None
 
     @classmethod
