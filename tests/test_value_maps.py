@@ -455,7 +455,7 @@ def test_policy_options_from_a_tree() -> None:
         make_policy({"value_maps": {"variant": "compact", "resolution": 60}})
     assert make_policy({"value_maps": {"variant": "compact", "device": "auto"}}).device.type == (
         "cuda" if torch.cuda.is_available() else "cpu")
-    with pytest.raises(PolicySpecError, match="device must be auto, cpu, cuda or cuda:N, found 'tpu9'"):
+    with pytest.raises(PolicySpecError, match="device: expected auto, cpu, cuda or cuda:N, found 'tpu9'"):
         make_policy({"value_maps": {"device": "tpu9"}})
     if not torch.cuda.is_available():  # a tree naming the robot PC's GPU, run on a laptop
         check_policy({"value_maps": {"device": "cuda"}})  # spelt right: the tree loads

@@ -106,6 +106,7 @@ from funnels.skills.policies.value_maps import (
     ValueMapConfig,
     ValueMapPolicy,
     action_view_pixels,
+    check_device,
     combine,
     decode_action,
     lift_view_pixels,
@@ -307,11 +308,7 @@ class TrainConfig(BaseModel):
     @field_validator("device")
     @classmethod
     def _device_spelling(cls, value: str) -> str:
-        if value != "auto":  # the spelling only: a config written on a laptop may name a GPU
-            try:
-                torch.device(value)
-            except RuntimeError:
-                raise ValueError(f"expected auto, cpu, cuda or cuda:N, found {value!r}") from None
+        check_device(value)
         return value
 
     @field_validator("category")

@@ -802,6 +802,21 @@ def _target_frame(observation: Observation, target: Pose2D | Sequence[float] | N
 
 
 ACTING_OPTIONS = ("refused_radius", "max_checks")
+VARIANTS: dict[str, Callable[..., ValueMapConfig]] = {
+    "paper": ValueMapConfig.paper, "compact": ValueMapConfig.compact, "implementation": ValueMapConfig.implementation}
+
+
+def check_device(name: Any) -> None:
+    """Refuse a ``device`` that is not "auto", "cpu", "cuda", "cuda:N", ... (ValueError).
+    The spelling only: a tree or config written on a laptop may name the robot PC's GPU."""
+    if name == "auto":
+        return
+    try:
+        if isinstance(name, bool) or not isinstance(name, str) or not name:
+            raise RuntimeError
+        torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"expected auto, cpu, cuda or cuda:N, found {name!r}") from None
 
 
 def resolve_device(name: str | torch.device = "auto") -> torch.device:
@@ -809,22 +824,19 @@ def resolve_device(name: str | torch.device = "auto") -> torch.device:
     there is one, else the CPU), "cpu", "cuda", "cuda:N", ...
 
     Raises:
-        ValueError: An unknown device, or a GPU asked for where torch sees none.
+        ValueError: A misspelt device, or a GPU asked for where torch sees none.
     """
-    if isinstance(name, torch.device):
-        device = name
-    elif name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    else:
+    if not isinstance(name, torch.device):
         try:
-            device = torch.device(str(name))
-        except RuntimeError:
-            raise ValueError(f"device must be auto, cpu, cuda or cuda:N, found {name!r}") from None
+            check_device(name)
+        except ValueError as exc:
+            raise ValueError(f"device: {exc}") from None
+        if name == "auto":
+            return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {str(name)!r}: torch sees no GPU here (use auto or cpu)")
     return device
-VARIANTS: dict[str, Callable[..., ValueMapConfig]] = {
-    "paper": ValueMapConfig.paper, "compact": ValueMapConfig.compact, "implementation": ValueMapConfig.implementation}
 
 
 @dataclass
@@ -853,13 +865,10 @@ def _parse_options(options: Mapping[str, Any] | None) -> _Options:
         raise refuse(f"expected a mapping of options, found {options!r}")
     opts = dict(options or {})
     checkpoint, device = opts.pop("checkpoint", None), opts.pop("device", "cpu")
-    if isinstance(device, bool) or not isinstance(device, str) or not device:
-        raise refuse(f"device must be auto, cpu, cuda or cuda:N, found {device!r}")
-    if device != "auto":
-        try:
-            torch.device(device)  # the spelling only: a tree checked on a laptop may name the robot PC's GPU
-        except RuntimeError:
-            raise refuse(f"device must be auto, cpu, cuda or cuda:N, found {device!r}") from None
+    try:
+        check_device(device)
+    except ValueError as exc:
+        raise refuse(f"device: {exc}") from None
     acting = {k: opts.pop(k) for k in ACTING_OPTIONS if k in opts}
     for k, v in acting.items():
         kinds = (int,) if k == "max_checks" else (int, float)
