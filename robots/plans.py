@@ -16,6 +16,7 @@ release line towards ``direction`` (measured in the sim).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -220,6 +221,9 @@ def _p(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
 
 
+HOME_TOLERANCE = 0.01  # m: an EE farther than this from its home position is away from home
+
+
 def plan_action(
     action: Action,
     start: dict[str, np.ndarray],
@@ -227,12 +231,17 @@ def plan_action(
     cfg: PlanConfig | None = None,
     *,
     arm: str | None = None,
+    via_home: bool = False,
 ) -> Plan:
     """Plan ``action`` from the arms' current EE positions ``start``.
 
     ``arm`` overrides a PickPlace's ``"auto"`` (the backend picks it by reachability).
+    ``via_home``: both arms first move home (phase "recover"), and the action is planned
+    from there (see :meth:`funnels.robots.sim.backend.SimBackend.start`).
     """
     cfg = cfg or PlanConfig()
+    if via_home and not isinstance(action, Home):
+        return _after_recovery(plan_action(action, home, home, cfg, arm=arm), start, home, cfg)
     if isinstance(action, PickPlace):
         return plan_pick_place(action, start, home, cfg, arm=arm or action.arm)
     if isinstance(action, DualPickPlace):
@@ -246,6 +255,22 @@ def plan_action(
         b.move(home, phase="home")
         return b.build(action)
     raise TypeError(f"no plan for action {action!r}")
+
+
+def _after_recovery(plan: Plan, start: dict[str, np.ndarray], home: dict[str, np.ndarray], cfg: PlanConfig) -> Plan:
+    """``plan`` (which starts at ``home``) after a move of both arms from ``start`` home."""
+    b = _Builder(start, cfg)
+    b.move(home, phase="recover")
+    d = b.t
+    paths = {}
+    for a, path in plan.paths.items():
+        moved = b.paths[a]
+        for t, p, mode in zip(path.times[1:], path.points[1:], path.modes):
+            moved.add(t + d, p, mode)
+        paths[a] = moved
+    events = [dataclasses.replace(e, t=e.t + d) for e in plan.events]
+    phases = [(0.0, d, "recover")] + [(t0 + d, t1 + d, name) for t0, t1, name in plan.phases]
+    return dataclasses.replace(plan, paths=paths, events=events, duration=plan.duration + d, phases=phases)
 
 
 PICK_PLACE_PHASES = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat", "home")

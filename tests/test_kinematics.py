@@ -43,3 +43,25 @@ def test_arms_crossing_violates_clearance() -> None:
     pa = kin.arms["left"].link_points(kin.arms["left"].home_q)
     pb = kin.arms["right"].link_points(kin.arms["right"].home_q)
     assert arm_clearance(pa, pb, 0.05) > 0.1 and home["left"][0] < 0 < home["right"][0]
+
+
+def test_a_plan_via_home_goes_home_first_then_runs_the_action_as_planned_from_home() -> None:
+    from funnels.robots.base import PickPlace
+    from funnels.robots.plans import PlanConfig, plan_action
+
+    kin, cfg = DualArm(), PlanConfig()
+    home = kin.home_positions()
+    start = {a: home[a] + np.array([0.3 if a == "left" else -0.3, 0.1, -0.2]) for a in home}
+    pp = PickPlace(pick=(0.1, 0.1, 0.0), place=(0.0, 0.1, 0.0), lift=0.1, arm="right")
+    from_home = plan_action(pp, home, home, cfg, arm="right")
+    via = plan_action(pp, start, home, cfg, arm="right", via_home=True)
+    t0, t1, name = via.phases[0]
+    assert (t0, name) == (0.0, "recover") and via.duration == from_home.duration + t1
+    for a in home:
+        np.testing.assert_allclose(via.paths[a].at(0.0), start[a])
+        np.testing.assert_allclose(via.paths[a].at(t1), home[a])
+        for t in np.linspace(0.0, from_home.duration, 17):
+            np.testing.assert_allclose(via.paths[a].at(t1 + t), from_home.paths[a].at(t), atol=1e-9)
+    assert [(e.arm, e.close, round(e.t - t1, 9)) for e in via.events] == \
+        [(e.arm, e.close, round(e.t, 9)) for e in from_home.events]
+    assert [p[2] for p in via.phases[1:]] == [p[2] for p in from_home.phases]

@@ -15,6 +15,7 @@ import pytest
 
 from funnels.robots.base import (Backend, DualPickPlace, Fling, Home, IronStroke, MotionStatus, PickPlace, Pose2D,
                                  SettingError, make_backend)
+from funnels.robots.plans import plan_action
 from funnels.robots.sim.backend import SimBackend
 from funnels.robots.sim.camera import cloth_mask_from_rgb
 from funnels.robots.sim.garments import CATEGORIES, make_garment
@@ -407,6 +408,30 @@ def test_nested_settings_from_a_tree_file_reach_the_world() -> None:
     with pytest.raises(SettingError, match="'world.material' has no setting 'frictoin'") as refused:
         SimBackend(world={"material": {"frictoin": 0.3}})
     assert refused.value.path == ("world", "material", "frictoin") and "friction" in refused.value.known
+
+
+def test_an_action_blocked_from_where_a_stopped_motion_left_the_arms_goes_home_first(backend: SimBackend,
+                                                                                       canonical_shirt) -> None:
+    """A motion that fails part-way leaves the arms where it stopped; a pick&place whose
+    path from there brings its arm within the clearance of the other is planned via home
+    (phase "recover"), not refused (the same correction was refused until the funnel gave up)."""
+    backend.reset(canonical_shirt)
+    m = backend.start(Fling(left=(-0.08, 0.15, 0.01), right=(0.08, 0.15, 0.01), height=0.6, direction=(0.0, 1.0)))
+    while m.t < 1.7:  # descending to the grasps
+        assert m.poll() is MotionStatus.RUNNING, m.reason
+    m.cancel()
+    pp = PickPlace(pick=(0.1, 0.1, 0.0), place=(0.0, 0.1, 0.0), lift=0.1, arm="right")
+    home = backend.kin.home_positions()
+    direct = plan_action(pp, backend._ee, home, backend.plan_config, arm="right")
+    times, paths = direct.sample(backend.plan_sample)
+    assert "the arms would come" in backend.kin.solve(times, paths, backend._q)[1]  # blocked from there
+    assert backend.check(pp) is None
+    motion = backend.start(pp)
+    assert motion.plan.phases[0][2] == "recover" and motion.plan.phases[1][2] == "approach"
+    assert run(motion) is MotionStatus.SUCCESS, motion.reason
+    picked = backend.start(pp)  # from home now: planned directly
+    assert picked.plan.phases[0][2] == "approach"
+    picked.cancel()
 
 
 def test_cancelled_fling_leaves_a_valid_state(backend: SimBackend, canonical_shirt) -> None:

@@ -415,3 +415,27 @@ def test_compile_plan_groups_rests_scales_arms_together_and_keeps_events(sim) ->
     l_down, r_down = steps[0].paths["left"][0], steps[0].paths["right"][0]
     assert l_down.speed == pytest.approx(r_down.speed)  # equal lengths, same factor
     assert not isinstance(steps[-1], GripperStep) and steps[-1].paths["left"][-1].blend == 0.0
+
+
+def test_an_action_blocked_from_where_a_stopped_motion_left_the_arms_goes_home_first(sim) -> None:
+    """As on the sim backend: from the joints a fling stopped at (descending to its
+    grasps), a pick&place whose path would bring the arms within the clearance is planned
+    via home, not refused."""
+    from funnels.robots.plans import plan_action
+
+    b, _, _ = sim
+    home = b.kin.home_positions()
+    fling = plan_action(Fling(left=(-0.08, 0.15, 0.01), right=(0.08, 0.15, 0.01), height=0.6, direction=(0.0, 1.0),
+                              width=0.3), home, home, b.plan_config)
+    times, paths = fling.sample(0.05)
+    q, reason = b.kin.solve(times, paths, b.kin.home_q())
+    assert not reason
+    stopped = {a: q[a][int(np.searchsorted(times, 1.7))] for a in q}
+    pp = PickPlace(pick=(0.1, 0.1, 0.0), place=(0.0, 0.1, 0.0), lift=0.1, arm="right")
+    start = {a: b.kin.arms[a].fk(stopped[a])[0] for a in stopped}
+    direct = plan_action(pp, start, home, b.plan_config, arm="right")
+    t, p = direct.sample(b.cfg.motion.check_dt)
+    assert "the arms would come" in b.kin.solve(t, p, stopped)[1]
+    prepared = b._plan_and_solve(pp, "PickPlace", stopped)
+    assert not isinstance(prepared, str), prepared
+    assert [ph[2] for ph in prepared[0].phases[:2]] == ["recover", "approach"]

@@ -38,7 +38,7 @@ from ..base import (
     SettingError,
 )
 from ..kinematics import ARMS, DualArm, KinematicsConfig
-from ..plans import PICK_PLACE_PHASES, PlanConfig, plan_action
+from ..plans import HOME_TOLERANCE, PICK_PLACE_PHASES, PlanConfig, plan_action
 from .camera import BACK_RGB, BOARD_RGB, FRONT_RGB, TABLE_RGB, CameraConfig, make_camera, render
 from .garments import BACK, Garment
 from .primitives import ClothMonitor, FaultLimits, SettleConfig, SimMotion
@@ -342,13 +342,20 @@ class SimBackend:
             return "IronStroke: this scene has no iron (use scene='ironing')"
         reasons = []
         home = self.kin.home_positions()
-        for arm in candidates:
-            plan = plan_action(action, self._ee, home, self.plan_config, arm=arm)
-            times, paths = plan.sample(self.plan_sample)
-            q, reason = self.kin.solve(times, paths, self._q)
-            if not reason:
-                return action, plan, times, q
-            reasons.append(reason)
+        # Away from home (a motion that failed part-way stops where it was), a path that
+        # cannot start from there may go home first: a pick&place's idle arm stays where a
+        # stopped fling left it, and the same correction was refused until the funnel gave
+        # up (folding table, second set, session 33: 2 of its 6 failures).
+        away = max(float(np.linalg.norm(self._ee[a] - home[a])) for a in ARMS) > HOME_TOLERANCE
+        for via_home in (False, True) if away else (False,):
+            for arm in candidates:
+                plan = plan_action(action, self._ee, home, self.plan_config, arm=arm, via_home=via_home)
+                times, paths = plan.sample(self.plan_sample)
+                q, reason = self.kin.solve(times, paths, self._q)
+                if not reason:
+                    return action, plan, times, q
+                if not via_home:
+                    reasons.append(reason)
         return f"{name} is infeasible: " + "; ".join(reasons)
 
     def substeps_for(self, action: Action) -> int:

@@ -777,23 +777,31 @@ class UR5Backend:
 
     def _plan_and_solve(self, action: Action, what: str,
                         q_start: Mapping[str, np.ndarray]) -> tuple[Any, np.ndarray, Any, list[Step]] | str:
-        from funnels.robots.plans import plan_action
+        from funnels.robots.plans import HOME_TOLERANCE, plan_action
 
         start = {a: self.kin.arms[a].fk(q_start[a])[0] for a in ARMS}
+        home = self.kin.home_positions()
         arm, reason = self._choose_arm(action)
         if reason:
             return f"refused {what}: {reason}"
-        try:
-            plan = plan_action(action, start, self.kin.home_positions(), self.plan_config, arm=arm)
-        except (TypeError, ValueError) as exc:
-            return f"refused {what}: {exc}"
-        for ev in plan.events:
-            if getattr(self.cfg.arms, ev.arm).gripper.type == "none":
-                return f"refused {what}: the plan uses the {ev.arm} gripper, which the config says is none"
-        times, paths = plan.sample(self.cfg.motion.check_dt)
-        q, reason = self.kin.solve(times, paths, q_start)
+        # As the sim backend: from where a failed motion stopped, home first if need be.
+        away = max(float(np.linalg.norm(start[a] - home[a])) for a in ARMS) > HOME_TOLERANCE
+        first = ""
+        for via_home in (False, True) if away else (False,):
+            try:
+                plan = plan_action(action, start, home, self.plan_config, arm=arm, via_home=via_home)
+            except (TypeError, ValueError) as exc:
+                return f"refused {what}: {exc}"
+            for ev in plan.events:
+                if getattr(self.cfg.arms, ev.arm).gripper.type == "none":
+                    return f"refused {what}: the plan uses the {ev.arm} gripper, which the config says is none"
+            times, paths = plan.sample(self.cfg.motion.check_dt)
+            q, reason = self.kin.solve(times, paths, q_start)
+            if not reason:
+                break
+            first = first or reason
         if reason:
-            return f"refused {what}: {reason}; nothing moved"
+            return f"refused {what}: {first}; nothing moved"
         gt = {a: _gripper_time(getattr(self.cfg.arms, a).gripper) for a in ARMS}
         steps = compile_plan(plan, times, q, self.models, self.cfg.limits.limits(),
                              blend_radius=self.cfg.motion.blend_radius, gripper_times=gt)
