@@ -439,3 +439,5 @@ def test_an_action_blocked_from_where_a_stopped_motion_left_the_arms_goes_home_f
     prepared = b._plan_and_solve(pp, "PickPlace", stopped)
     assert not isinstance(prepared, str), prepared
     assert [ph[2] for ph in prepared[0].phases[:2]] == ["recover", "approach"]
+    plan, times, q, steps = prepared
+    assert steps and times[-1] == pytest.approx(plan.duration)  # compiled for the controllers, recover first
