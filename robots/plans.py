@@ -237,7 +237,8 @@ def plan_action(
 
     ``arm`` overrides a PickPlace's ``"auto"`` (the backend picks it by reachability).
     ``via_home``: both arms first move home (phase "recover"), and the action is planned
-    from there (see :meth:`funnels.robots.sim.backend.SimBackend.start`).
+    from there; the backends ask for it when a plan cannot start from where a failed
+    motion left the arms.
     """
     cfg = cfg or PlanConfig()
     if via_home and not isinstance(action, Home):

@@ -345,7 +345,7 @@ class SimBackend:
         # Away from home (a motion that failed part-way stops where it was), a path that
         # cannot start from there may go home first: a pick&place's idle arm stays where a
         # stopped fling left it, and the same correction was refused until the funnel gave
-        # up (folding table, second set, session 33: 2 of its 6 failures).
+        # up (folding table, second set, task 27, session 33; bench/stopped_arms.py).
         away = max(float(np.linalg.norm(self._ee[a] - home[a])) for a in ARMS) > HOME_TOLERANCE
         for via_home in (False, True) if away else (False,):
             for arm in candidates:
