@@ -40,19 +40,25 @@ class YNode:
 
     def at(self, loc: tuple[Any, ...]) -> tuple[int, int]:
         """The position of the value at a pydantic-style ``loc`` path, as deep as it goes."""
+        return self._walk(loc)[1]
+
+    def depth(self, loc: tuple[Any, ...]) -> int:
+        """How many leading parts of ``loc`` this value holds."""
+        return self._walk(loc)[0]
+
+    def _walk(self, loc: tuple[Any, ...]) -> tuple[int, tuple[int, int]]:
         node: YNode = self
         pos = (self.line, self.column)
+        n = 0
         for part in loc:
             if isinstance(node.value, dict) and isinstance(part, str) and part in node.value:
-                pos = node.key_marks.get(part, pos)
                 node = node.value[part]
-                pos = (node.line, node.column)
             elif isinstance(node.value, list) and isinstance(part, int) and part < len(node.value):
                 node = node.value[part]
-                pos = (node.line, node.column)
             else:
                 break
-        return pos
+            pos, n = (node.line, node.column), n + 1
+        return n, pos
 
 
 _STANDARD_TAG_PREFIX = "tag:yaml.org,2002:"

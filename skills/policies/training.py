@@ -377,7 +377,7 @@ def load_train_config(path: str | os.PathLike[str], overrides: Mapping[str, Any]
 
     def where(loc: tuple[Any, ...], msg: str) -> Diagnostic:
         """In the most specific file that sets the deepest part of ``loc``."""
-        depth = [(_depth(doc, loc), i) for i, (_, doc) in enumerate(layers)]
+        depth = [(doc.depth(loc), i) for i, (_, doc) in enumerate(layers)]
         _, i = max(depth)
         display, doc = layers[i]
         line, col = doc.at(loc)
@@ -445,20 +445,6 @@ def _merged(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
     for k, v in top.items():
         out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
-
-
-def _depth(doc: Any, loc: tuple[Any, ...]) -> int:
-    """How many leading parts of ``loc`` exist in ``doc`` (a YNode)."""
-    node, n = doc, 0
-    for part in loc:
-        if isinstance(node.value, dict) and isinstance(part, str) and part in node.value:
-            node = node.value[part]
-        elif isinstance(node.value, list) and isinstance(part, int) and part < len(node.value):
-            node = node.value[part]
-        else:
-            break
-        n += 1
-    return n
 
 
 def dump_train_config(config: TrainConfig, path: str | os.PathLike[str]) -> Path:
@@ -996,11 +982,6 @@ class Collector:
 
 
 # ======================================================================== learner
-def pick_device(name: str = "auto") -> torch.device:
-    """"auto": the first GPU when there is one, else the CPU (:func:`resolve_device`)."""
-    return resolve_device(name)
-
-
 class Learner:
     """Adam on the chosen-pixel loss of both reward terms (train-mode BatchNorm), plus,
     with ``margin_weight``, DQfD's large-margin loss on the batch's expert transitions.
@@ -1155,7 +1136,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str], resume: bool = T
     """
     out = Path(out_dir)
     try:
-        device = pick_device(config.device)
+        device = resolve_device(config.device)
     except ValueError as exc:  # a GPU asked for where there is none
         raise TrainingError(f"config device: {exc}") from None
     out.mkdir(parents=True, exist_ok=True)
