@@ -224,6 +224,12 @@ def _p(x) -> np.ndarray:
 HOME_TOLERANCE = 0.01  # m: an EE farther than this from its home position is away from home
 
 
+def away_from_home(start: dict[str, np.ndarray], home: dict[str, np.ndarray]) -> bool:
+    """Whether an arm's EE is away from its home position (where a failed motion stopped):
+    then a plan that cannot start from there may go ``via_home``."""
+    return max(float(np.linalg.norm(np.asarray(start[a]) - home[a])) for a in home) > HOME_TOLERANCE
+
+
 def plan_action(
     action: Action,
     start: dict[str, np.ndarray],

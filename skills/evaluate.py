@@ -167,9 +167,10 @@ def run_key(tasks: str, episode: dict[str, Any]) -> dict[str, Any]:
            "episode": json.loads(json.dumps(settings, sort_keys=True, default=repr)), "code": code_version()}
     checkpoint = policy_checkpoint(episode.get("policy"))
     if checkpoint is not None:  # a checkpoint trained again at the same path is another run
-        if not resolve_checkpoint_path(checkpoint).is_file():
+        found = resolve_checkpoint_path(checkpoint)
+        if not found.is_file():
             raise ValueError(f"policy checkpoint {checkpoint}: no such file")
-        key["checkpoint"] = hashlib.sha1(resolve_checkpoint_path(checkpoint).read_bytes()).hexdigest()
+        key["checkpoint"] = hashlib.sha1(found.read_bytes()).hexdigest()
     return key
 
 

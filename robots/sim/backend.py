@@ -38,7 +38,7 @@ from ..base import (
     SettingError,
 )
 from ..kinematics import ARMS, DualArm, KinematicsConfig
-from ..plans import HOME_TOLERANCE, PICK_PLACE_PHASES, PlanConfig, plan_action
+from ..plans import PICK_PLACE_PHASES, PlanConfig, away_from_home, plan_action
 from .camera import BACK_RGB, BOARD_RGB, FRONT_RGB, TABLE_RGB, CameraConfig, make_camera, render
 from .garments import BACK, Garment
 from .primitives import ClothMonitor, FaultLimits, SettleConfig, SimMotion
@@ -346,8 +346,7 @@ class SimBackend:
         # cannot start from there may go home first: a pick&place's idle arm stays where a
         # stopped fling left it, and the same correction was refused until the funnel gave
         # up (folding table, second set, task 27, session 33; bench/stopped_arms.py).
-        away = max(float(np.linalg.norm(self._ee[a] - home[a])) for a in ARMS) > HOME_TOLERANCE
-        for via_home in (False, True) if away else (False,):
+        for via_home in (False, True) if away_from_home(self._ee, home) else (False,):
             for arm in candidates:
                 plan = plan_action(action, self._ee, home, self.plan_config, arm=arm, via_home=via_home)
                 times, paths = plan.sample(self.plan_sample)

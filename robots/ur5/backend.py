@@ -777,7 +777,7 @@ class UR5Backend:
 
     def _plan_and_solve(self, action: Action, what: str,
                         q_start: Mapping[str, np.ndarray]) -> tuple[Any, np.ndarray, Any, list[Step]] | str:
-        from funnels.robots.plans import HOME_TOLERANCE, plan_action
+        from funnels.robots.plans import away_from_home, plan_action
 
         start = {a: self.kin.arms[a].fk(q_start[a])[0] for a in ARMS}
         home = self.kin.home_positions()
@@ -785,9 +785,8 @@ class UR5Backend:
         if reason:
             return f"refused {what}: {reason}"
         # As the sim backend: from where a failed motion stopped, home first if need be.
-        away = max(float(np.linalg.norm(start[a] - home[a])) for a in ARMS) > HOME_TOLERANCE
         first = ""
-        for via_home in (False, True) if away else (False,):
+        for via_home in (False, True) if away_from_home(start, home) else (False,):
             try:
                 plan = plan_action(action, start, home, self.plan_config, arm=arm, via_home=via_home)
             except (TypeError, ValueError) as exc:
