@@ -456,16 +456,37 @@ def test_blow_up_is_detected_and_the_last_good_state_restored(backend: SimBacken
     backend.reset(canonical_shirt)
     kp = backend.observe().truth["keypoints"]
     m = backend.start(PickPlace(pick=tuple(kp["left_waist"]), place=(-0.1, -0.1, 0.0), lift=0.1))
-    for _ in range(12):
-        m.poll()
+    while m.plan.phase_at(m.t) != "carry":  # lifted
+        assert m.poll() is MotionStatus.RUNNING, m.reason
     good = backend.monitor.last_good.copy()
     bad = backend.world.vertices()
     bad[5] += (0.0, 0.0, 3.0)  # a vertex thrown 3 m in one step, as in a blow-up
     backend.world.set_vertices(bad)
     assert run(m) is MotionStatus.FAILURE
     assert "blew up" in m.reason and "restored" in m.reason
-    np.testing.assert_allclose(backend.world.vertices(), good)
     assert not backend.world.holding()
+    # The last good state, let fall to rest before the refusal is reported: the next
+    # observation shows cloth on the table, not cloth in the air.
+    v = backend.observe().truth["vertices"]
+    assert backend.monitor.settled
+    assert good[:, 2].max() > 0.1 and v[:, 2].max() < good[:, 2].max() - 0.03
+    np.testing.assert_allclose(v[:, :2].mean(axis=0), good[:, :2].mean(axis=0), atol=0.03)
+
+
+def test_a_cloth_restored_in_the_air_falls_to_rest(backend: SimBackend, canonical_shirt) -> None:
+    """A restored state starts at rest; its monitor must not call it settled before it has
+    fallen (it did after one step, and physics stopped with the cloth 19 cm up)."""
+    backend.reset(canonical_shirt)
+    flat = backend.world.vertices()
+    backend.restore_state(flat + (0.0, 0.0, 0.2))
+    backend.world.step()
+    backend.monitor.after_step(backend.world.vertices())
+    assert not backend.monitor.settled
+    waited = backend.let_cloth_settle(3.0)
+    assert backend.monitor.settled and 0.2 < waited < 3.0
+    v = backend.world.vertices()
+    assert abs(v[:, 2].mean() - flat[:, 2].mean()) < 0.02
+    assert backend.let_cloth_settle(3.0) == 0.0  # at rest: nothing to step
 
 
 def test_cloth_off_the_table_puts_it_back_where_the_action_found_it(small_backend) -> None:

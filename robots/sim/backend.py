@@ -182,19 +182,27 @@ class SimBackend:
         """Idle time: the clock moves; an unsettled cloth keeps falling meanwhile."""
         if self._motion is not None and self._motion.status is MotionStatus.RUNNING:
             return
+        self.let_cloth_settle(min(dt, 2.0))
+        self._clock += dt
+
+    def let_cloth_settle(self, max_time: float) -> float:
+        """Step an unsettled cloth, nothing held, until it rests or ``max_time`` (s) has
+        passed; a fault on the way restores the last good state and ends it. Returns the
+        time stepped (the caller moves the clock)."""
         if self.garment is None or self.monitor.settled:
-            self._clock += dt
-            return
-        steps = int(round(min(dt, 2.0) / self.world.config.time_step))
-        for _ in range(steps):
+            return 0.0
+        ts = self.world.config.time_step
+        steps = 0
+        while steps < int(round(max_time / ts)):
             self.world.step()
+            steps += 1
             fault = self.monitor.after_step(self.world.vertices())
             if fault:
                 self.restore_last_good()
                 break
             if self.monitor.settled:
                 break
-        self._clock += dt
+        return steps * ts
 
     def _generate_task(self) -> Task:
         """The seed's next task. As ``generate_tasks`` does, a garment instance whose every
@@ -477,9 +485,10 @@ class SimBackend:
         (still moving as far as the monitor knows, so the next steps let it settle)."""
         self._reload(self.monitor.last_good, settled=False)
 
-    def restore_state(self, positions: np.ndarray) -> None:
-        """The cloth at ``positions`` (a state it was in before), in a rebuilt world."""
-        self._reload(positions, settled=False)
+    def restore_state(self, positions: np.ndarray, settled: bool = False) -> None:
+        """The cloth at ``positions`` (a state it was in before), in a rebuilt world;
+        ``settled`` when it was at rest there."""
+        self._reload(positions, settled=settled)
 
     def _reload(self, positions: np.ndarray, settled: bool) -> None:
         self.world.load(self.garment, positions, self.task.scene if self.task else "table")

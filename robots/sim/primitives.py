@@ -92,7 +92,8 @@ class SettleConfig:
         mean_speed: settled when the mean vertex speed, averaged over ``window``, is
             below this (m/s).
         window: averaging time (s) of the mean speed.
-        max_time: the longest a motion waits for the cloth after its plan (s).
+        max_time: the longest a motion waits for the cloth after its plan, or after
+            the restore that ends a refused one (s).
     """
 
     mean_speed: float = 0.08
@@ -119,6 +120,7 @@ class ClothMonitor:
         self.prev: np.ndarray | None = None
         self.mean_speed = 0.0
         self.settled = True
+        self._hold_unsettled = 0  # steps before the mean speed may call a restored cloth settled
         self.last_good: np.ndarray | None = None
         self._newer_good: np.ndarray | None = None
         self._since_good = 0
@@ -132,6 +134,10 @@ class ClothMonitor:
         self.prev = positions.copy()
         self.mean_speed = 0.0
         self.settled = settled
+        # A restored state starts at rest, so the mean speed starts at 0 and called it
+        # settled after one step: a cloth restored mid-air stayed there, not stepped, until
+        # the next grasp (measured, 19 cm over the table). One averaging window first.
+        self._hold_unsettled = 0 if settled else int(math.ceil(self.b.settle.window / self.b.world.config.time_step))
         self.last_good = positions.copy()
         self._newer_good = positions.copy()
         self._since_good = 0
@@ -189,7 +195,8 @@ class ClothMonitor:
             return ClothFault(f"the cloth left the table ({int(out.sum())} vertices off it)", blew_up=False)
         alpha = min(1.0, dt / max(b.settle.window, dt))
         self.mean_speed += alpha * (float(speed.mean()) - self.mean_speed)
-        self.settled = self.mean_speed < b.settle.mean_speed
+        self._hold_unsettled = max(0, self._hold_unsettled - 1)
+        self.settled = self.mean_speed < b.settle.mean_speed and not self._hold_unsettled
         self._since_good += 1
         if self._since_good >= 12 and not self._fast:  # keep a recent good state (every 0.05 s)
             # Restore the one before: the latest may already hold the stress (layers
@@ -239,6 +246,7 @@ class SimMotion:
         self.place_error: dict[str, float] = {}  # arm -> how far (m) its vertices rest from where it let go
         self._yaw = _stroke_yaw(plan)
         self.start_positions = backend.world.vertices()  # where a refused action leaves the cloth
+        self.start_settled = backend.monitor.settled
         backend.monitor.begin_motion(self.start_positions)
 
     # ------------------------------------------------------------------ protocol
@@ -252,7 +260,7 @@ class SimMotion:
                 if self._advance_one():
                     break
         except Exception as exc:  # pybullet errors must end the motion, never hang it
-            self._fail(f"{self.name}: simulator error: {exc}")
+            self._fail(f"{self.name}: simulator error: {exc}", settle=False)
         self.ticks += 1
         b._log_tick(self)
         return self.status
@@ -392,16 +400,22 @@ class SimMotion:
             self.status = MotionStatus.SUCCESS
         self.b._motion_ended(self)
 
-    def _fail(self, reason: str, to: np.ndarray | None = None) -> None:
-        """End the motion; the cloth goes back to ``to``, or else to the last good state."""
-        self.b.world.release_all()
+    def _fail(self, reason: str, to: np.ndarray | None = None, settle: bool = True) -> None:
+        """End the motion; the cloth goes back to ``to``, or else to the last good state,
+        and (``settle``) comes to rest there before the motion ends: the last good state of a
+        lift is mid-air, and the next observation showed it there (the expert then chose
+        grasps up to 24 cm over the table, fold table set 2, task 13)."""
+        b = self.b
+        b.world.release_all()
         self.status = MotionStatus.FAILURE
         self.reason = reason
         if to is not None:
-            self.b.restore_state(to)
+            b.restore_state(to, settled=self.start_settled)
         else:
-            self.b.restore_last_good()
-        self.b._motion_ended(self)
+            b.restore_last_good()
+        if settle:
+            b._clock += b.let_cloth_settle(b.settle.max_time)
+        b._motion_ended(self)
 
     def info(self) -> dict[str, Any]:
         return dict(ticks=self.ticks, steps=self.steps, physics_steps=self.physics_steps,
