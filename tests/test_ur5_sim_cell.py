@@ -86,6 +86,30 @@ def test_cloth_off_the_table_in_the_cell_puts_it_back_where_the_action_found_it(
         sim.close()
 
 
+def test_a_blow_up_in_the_cells_lift_lets_the_restored_cloth_fall_before_the_refusal(tmp_path: Path) -> None:
+    """As on the sim backend: the last good state of a lift is mid-air; the refusal is
+    reported with the cloth at rest on the table, not hanging where the grippers let go."""
+    sim = SimBackend(kind="canonical", seed=1, vertex_budget=240)
+    cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
+    try:
+        cell.reset()
+        pick = cell.observe().truth["vertices"][sim.garment.keypoints["left_sleeve"]]
+        m = cell.start(PickPlace(pick=tuple(float(c) for c in pick),
+                                 place=(float(pick[0]) - 0.1, float(pick[1]) + 0.1, 0.0), lift=0.15))
+        while sim.world.vertices()[:, 2].max() < 0.12:
+            assert m.poll() is MotionStatus.RUNNING, m.reason
+        good = sim.monitor.last_good.copy()
+        bad = sim.world.vertices()
+        bad[5] += (0.0, 0.0, 3.0)
+        sim.world.set_vertices(bad)
+        assert run(m) is MotionStatus.FAILURE and "restored the last good state" in m.reason, m.reason
+        assert good[:, 2].max() > 0.1
+        assert sim.monitor.settled and sim.world.vertices()[:, 2].max() < good[:, 2].max() - 0.03
+    finally:
+        cell.close()
+        sim.close()
+
+
 def test_fold_shirt_tree_runs_through_the_ur5_backend_on_simulated_arms(tmp_path: Path) -> None:
     """Every node of trees/fold_shirt.yaml runs through the UR5 backend (a canonical start,
     so the funnel converges at once and the test stays short). In a fresh process:

@@ -88,12 +88,14 @@ class _CellMotion:
         self._settle = 0.0
         self._grasps_before = cell.grasps
         self.start_positions = start_positions  # where a refused action leaves the cloth
+        self.start_settled = cell.sim.monitor.settled
 
     def poll(self) -> MotionStatus:
         if self.status is not MotionStatus.RUNNING:
             return self.status
         cell = self.cell
-        fault = cell.step_cell(cell.tick_time, self.substeps, start=self.start_positions)
+        fault = cell.step_cell(cell.tick_time, self.substeps, start=self.start_positions,
+                               start_settled=self.start_settled)
         if (fault and fault.blew_up and self._released()
                 and len(self.recovered) < cell.sim.fault_limits.recoveries_after_release):
             # As the sim backend's motions: a blow-up once the cloth is let go is the stacked
@@ -102,6 +104,12 @@ class _CellMotion:
         elif fault:
             self.inner.cancel()
             cell.stop_all()
+            # The restored cloth comes to rest before the refusal is reported, as the sim
+            # backend's does: a lift's last good state is mid-air.
+            waited = 0.0
+            while not cell.sim.monitor.settled and waited < cell.sim.settle.max_time:
+                cell.step_cell(cell.tick_time)
+                waited += cell.tick_time
             undone = "restored the last good state" if fault.blew_up else "the cloth put back where the action found it"
             return self._end(MotionStatus.FAILURE, f"{fault}; {undone}")
         status = self.inner.poll()
@@ -198,12 +206,13 @@ class SimulatedCellBackend(UR5Backend):
         if self._active is None:
             self.step_cell(dt)
 
-    def step_cell(self, dt: float, substeps: int = 1, start: np.ndarray | None = None) -> ClothFault | None:
+    def step_cell(self, dt: float, substeps: int = 1, start: np.ndarray | None = None,
+                  start_settled: bool = False) -> ClothFault | None:
         """Advance the cell by ``dt``: controllers integrate, the grippers follow their TCPs,
         physics steps (``substeps`` per time step, as the sim backend's motion would).
         Returns the cloth fault that ended it (state restored: the last good one after a
         blow-up, ``start``, the motion's first, after cloth off the table, as the sim
-        backend's motions do), or None."""
+        backend's motions do; ``start_settled``: the cloth was at rest there), or None."""
         sim, world = self.sim, self.sim.world
         ts = world.config.time_step
         for _ in range(max(1, int(round(dt / ts)))):
@@ -229,7 +238,7 @@ class SimulatedCellBackend(UR5Backend):
                     if fault.blew_up or start is None:
                         sim.restore_last_good()
                     else:
-                        sim.restore_state(start)
+                        sim.restore_state(start, settled=start_settled)
                     return fault
         if self.log is not None and sim.garment is not None and hasattr(self.log, "mesh3d"):
             self.log.mesh3d("world/cloth", world.vertices(), sim.garment.triangles,
