@@ -108,6 +108,8 @@ def test_a_blow_up_in_the_cells_lift_lets_the_restored_cloth_fall_before_the_ref
     finally:
         cell.close()
         sim.close()
+    with pytest.raises(ValueError, match="tick_time: expected simulated seconds per motion poll > 0, got 0"):
+        SimulatedCellBackend(cell_config(tmp_path), tick_time=0)  # the wait above would divide by it
 
 
 def test_fold_shirt_tree_runs_through_the_ur5_backend_on_simulated_arms(tmp_path: Path) -> None:

@@ -1,7 +1,9 @@
 """The pybullet backend: :class:`SimBackend` implements :class:`funnels.robots.base.Backend`.
 
 ``SimBackend()`` just works: a shirt, a hard task generated from seed 0, 480 px images.
-The clock is simulated time; each ``Motion.poll()`` advances it by ``tick_time``.
+The clock is simulated time; each ``Motion.poll()`` advances it by ``tick_time`` (the
+poll that ends a refused motion by up to ``settle.max_time`` more: the restored cloth falls
+to rest).
 
 Privileged ``Observation.truth`` keys: ``mask`` (H, W) bool, ``goal_mask``, ``vertices``
 (N, 3), ``goal_vertices`` (N, 3, same order), ``keypoints`` {name: (3,)},

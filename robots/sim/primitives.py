@@ -1,8 +1,8 @@
 """Executing a :class:`~funnels.robots.plans.Plan` in the sim, one tick at a time.
 
 :class:`SimMotion` is the :class:`~funnels.robots.base.Motion` the sim backend returns:
-each ``poll()`` advances the simulation by one fixed slice of simulated time (the tick),
-moving the grippers along the plan, closing and opening them on the plan's events, and
+each ``poll()`` advances the simulation by one fixed slice of simulated time (the tick;
+the poll that ends a refused motion also lets the restored cloth fall to rest), moving the grippers along the plan, closing and opening them on the plan's events, and
 checking the cloth after every physics step (:class:`ClothMonitor`). After the plan it
 keeps stepping until the cloth has settled (mean vertex speed, not max: self-collision
 jitter keeps the fastest vertex at 0.07-0.45 m/s for ever) or a time cap.
@@ -245,7 +245,7 @@ class SimMotion:
         self._placed: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # arm -> (vertex ids, release point xy)
         self.place_error: dict[str, float] = {}  # arm -> how far (m) its vertices rest from where it let go
         self._yaw = _stroke_yaw(plan)
-        self.start_positions = backend.world.vertices()  # where a refused action leaves the cloth
+        self.start_positions = backend.world.vertices()  # where cloth off the table is put back
         self.start_settled = backend.monitor.settled
         backend.monitor.begin_motion(self.start_positions)
 
@@ -402,9 +402,11 @@ class SimMotion:
 
     def _fail(self, reason: str, to: np.ndarray | None = None, settle: bool = True) -> None:
         """End the motion; the cloth goes back to ``to``, or else to the last good state,
-        and (``settle``) comes to rest there before the motion ends: the last good state of a
-        lift is mid-air, and the next observation showed it there (the expert then chose
-        grasps up to 24 cm over the table, fold table set 2, task 13)."""
+        and (``settle``) falls to rest there before the motion ends, for at most
+        ``settle.max_time`` (a fault on the way restores the last good state again and
+        ends it): the last good state of a lift is mid-air, and the next observation
+        showed it there (the expert then chose grasps up to 24 cm over the table, fold
+        table set 2, task 13). A simulator error in the settle is added to the reason."""
         b = self.b
         b.world.release_all()
         self.status = MotionStatus.FAILURE
@@ -414,7 +416,10 @@ class SimMotion:
         else:
             b.restore_last_good()
         if settle:
-            b._clock += b.let_cloth_settle(b.settle.max_time)
+            try:
+                b._clock += b.let_cloth_settle(b.settle.max_time)
+            except Exception as exc:  # pybullet errors must end the motion, never hang it
+                self.reason += f" (the restored cloth did not settle: simulator error: {exc})"
         b._motion_ended(self)
 
     def info(self) -> dict[str, Any]:

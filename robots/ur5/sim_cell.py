@@ -7,7 +7,8 @@ with the hardware replaced: its arms are :class:`~.sim_driver.SimArmDriver` cont
 camera renders the sim's cloth through the calibrated intrinsics and pose. So a tree runs
 through exactly the code a real cell runs, against physics, in tests and on a laptop.
 
-Time is the cell's own: every ``poll()`` of a motion advances it by ``tick_time``,
+Time is the cell's own: every ``poll()`` of a motion advances it by ``tick_time`` (the
+one that ends a refused motion by up to ``settle.max_time`` more, the restored cloth falling),
 stepping physics at the sim's 1/240 s and letting the simulated controllers integrate to
 the same clock. Observations carry the sim's privileged ``truth`` (as the sim backend's
 do), so the expert funnel and the fold measurement work here too.
@@ -77,7 +78,8 @@ class SimCellCamera:
 
 
 class _CellMotion:
-    """A UR5 motion whose every poll first advances the simulated cell by one tick."""
+    """A UR5 motion whose every poll first advances the simulated cell by one tick (or,
+    refused, until the restored cloth rests)."""
 
     def __init__(self, cell: "SimulatedCellBackend", inner: Any, start_positions: np.ndarray,
                  substeps: int = 1) -> None:
@@ -87,7 +89,7 @@ class _CellMotion:
         self.recovered: list[str] = []
         self._settle = 0.0
         self._grasps_before = cell.grasps
-        self.start_positions = start_positions  # where a refused action leaves the cloth
+        self.start_positions = start_positions  # where cloth off the table is put back
         self.start_settled = cell.sim.monitor.settled
 
     def poll(self) -> MotionStatus:
@@ -106,10 +108,10 @@ class _CellMotion:
             cell.stop_all()
             # The restored cloth comes to rest before the refusal is reported, as the sim
             # backend's does: a lift's last good state is mid-air.
-            waited = 0.0
-            while not cell.sim.monitor.settled and waited < cell.sim.settle.max_time:
-                cell.step_cell(cell.tick_time)
-                waited += cell.tick_time
+            for _ in range(int(round(cell.sim.settle.max_time / cell.tick_time))):
+                if cell.sim.monitor.settled:
+                    break
+                cell.step_cell(cell.tick_time, start=self.start_positions, start_settled=self.start_settled)
             undone = "restored the last good state" if fault.blew_up else "the cloth put back where the action found it"
             return self._end(MotionStatus.FAILURE, f"{fault}; {undone}")
         status = self.inner.poll()
@@ -167,6 +169,8 @@ class SimulatedCellBackend(UR5Backend):
                  sim: Any = None, tick_time: float = 0.1, **kwargs: Any) -> None:
         from funnels.robots.sim.backend import SimBackend
 
+        if not tick_time > 0:
+            raise ValueError(f"tick_time: expected simulated seconds per motion poll > 0, got {tick_time!r}")
         self._own_sim = not isinstance(sim, SimBackend)
         self.sim = sim if isinstance(sim, SimBackend) else SimBackend(**(sim or {}))
         if self.sim.dual_pick_place_coarse_phases:  # the cell steps every phase alike: say so, not ignore it
