@@ -34,6 +34,14 @@ def cell_config(tmp: Path):
     return cfg
 
 
+def drag_the_left_sleeve(cell: SimulatedCellBackend, sim: SimBackend, lift: float):
+    """A fresh task, and a motion dragging its left sleeve 10 cm out and up (not polled yet)."""
+    cell.reset()
+    pick = cell.observe().truth["vertices"][sim.garment.keypoints["left_sleeve"]]
+    return cell.start(PickPlace(pick=tuple(float(c) for c in pick),
+                                place=(float(pick[0]) - 0.1, float(pick[1]) + 0.1, 0.0), lift=lift))
+
+
 def test_pick_place_through_the_ur5_backend_moves_the_simulated_cloth(tmp_path: Path) -> None:
     sim = SimBackend(kind="canonical", seed=1, vertex_budget=240)
     cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
@@ -70,10 +78,7 @@ def test_cloth_off_the_table_in_the_cell_puts_it_back_where_the_action_found_it(
     sim = SimBackend(kind="canonical", seed=1, vertex_budget=240)
     cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
     try:
-        cell.reset()
-        pick = cell.observe().truth["vertices"][sim.garment.keypoints["left_sleeve"]]
-        m = cell.start(PickPlace(pick=tuple(float(c) for c in pick),
-                                 place=(float(pick[0]) - 0.1, float(pick[1]) + 0.1, 0.0), lift=0.1))
+        m = drag_the_left_sleeve(cell, sim, lift=0.1)
         assert m.status is MotionStatus.RUNNING, m.reason
         start = slide_off_the_table(sim)
         assert run(m) is MotionStatus.FAILURE
@@ -92,10 +97,7 @@ def test_a_blow_up_in_the_cells_lift_lets_the_restored_cloth_fall_before_the_ref
     sim = SimBackend(kind="canonical", seed=1, vertex_budget=240)
     cell = SimulatedCellBackend(cell_config(tmp_path), sim=sim)
     try:
-        cell.reset()
-        pick = cell.observe().truth["vertices"][sim.garment.keypoints["left_sleeve"]]
-        m = cell.start(PickPlace(pick=tuple(float(c) for c in pick),
-                                 place=(float(pick[0]) - 0.1, float(pick[1]) + 0.1, 0.0), lift=0.15))
+        m = drag_the_left_sleeve(cell, sim, lift=0.15)
         while sim.world.vertices()[:, 2].max() < 0.12:
             assert m.poll() is MotionStatus.RUNNING, m.reason
         good = sim.monitor.last_good.copy()
