@@ -240,6 +240,27 @@ def test_close_and_cancel_stop_both_arms(tmp_path: Path) -> None:
     assert b.start(Home()).poll() is MotionStatus.FAILURE
 
 
+def test_a_motion_stopped_holding_the_cloth_opens_that_gripper_before_the_next_moves(sim) -> None:
+    """A stop leaves the grippers as they were; a gripper closed already would neither
+    grasp at the next pick nor let go of what it holds, so the next motion opens it first."""
+    b, clock, _ = sim
+    m = b.start(FOLD)
+    while not b.drivers["left"].state().gripper_closed:
+        assert m.poll() is MotionStatus.RUNNING, m.reason
+        clock.t += 0.02
+    m.cancel()
+    assert b.drivers["left"].state().gripper_closed and b.drivers["right"].state().gripper_closed
+    n = {a: len(d.commands) for a, d in b.drivers.items()}
+    assert run(b.start(Home()), clock) is MotionStatus.SUCCESS
+    for arm, d in b.drivers.items():
+        new = [c for c in d.commands[n[arm]:] if c[0] in ("move_path", "move_joints", "gripper")]
+        assert new[0] == ("gripper", False), (arm, new[:2])
+        assert not d.state().gripper_closed
+    # With the grippers open, a motion starts with its own first step, nothing added.
+    assert not isinstance(b._prepare(FLING), str) and b.start(FLING).steps == b.last_steps
+    assert b.last_steps[0] == b._prepare(FLING)[3][0]
+
+
 def test_speeds_and_accelerations_never_exceed_the_caps(tmp_path: Path) -> None:
     def caps(d: dict) -> None:
         d["limits"].update(tcp_speed=0.2, tcp_acceleration=0.8, joint_speed=0.7)

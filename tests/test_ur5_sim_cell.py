@@ -107,6 +107,20 @@ def test_a_blow_up_in_the_cells_lift_lets_the_restored_cloth_fall_before_the_ref
         assert run(m) is MotionStatus.FAILURE and "restored the last good state" in m.reason, m.reason
         assert good[:, 2].max() > 0.1
         assert sim.monitor.settled and sim.world.vertices()[:, 2].max() < good[:, 2].max() - 0.03
+        # The stopped arm's gripper is still closed (a stop holds what it holds), on nothing:
+        # idle time must not grasp the cloth again where that arm stopped.
+        assert cell.drivers["left"].state().gripper_closed
+        grasps = cell.grasps
+        cell.advance(0.5)
+        assert cell.grasps == grasps and not sim.world.holding()
+        # The next motion opens it before it moves, and grasps at its own pick.
+        sleeve = sim.garment.keypoints["left_sleeve"]
+        pick = sim.world.vertices()[sleeve]
+        again = cell.start(PickPlace(pick=tuple(float(c) for c in pick),
+                                     place=(float(pick[0]) - 0.1, float(pick[1]), 0.0), lift=0.05))
+        assert run(again) is MotionStatus.SUCCESS, again.reason
+        assert cell.grasps == grasps + 1
+        assert sim.world.vertices()[sleeve, 0] < pick[0] - 0.05
     finally:
         cell.close()
         sim.close()

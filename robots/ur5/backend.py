@@ -14,7 +14,10 @@ something moves:
 4. compile it into steps (:func:`compile_plan`): one ``moveL`` path per arm per step,
    speeds from the plan's timing, scaled down uniformly over both arms where a cap
    (TCP speed, TCP acceleration, joint speed) would be exceeded so the arms keep the
-   relative timing the clearance check assumed; gripper steps between them.
+   relative timing the clearance check assumed; gripper steps between them. A gripper
+   the driver reports closed (a failed motion stops the arms holding what they hold) is
+   opened first, before anything moves: every plan grasps and lets go within itself, and
+   a gripper closed already would neither grasp at the pick nor let go of what it holds.
 
 The :class:`UR5Motion` polls both drivers. A protective or emergency stop, a lost
 connection, a driver error or a step running past ``timeout_factor * expected +
@@ -739,6 +742,11 @@ class UR5Backend:
         if isinstance(prepared, str):
             return DoneMotion(MotionStatus.FAILURE, prepared)
         plan, times, q, steps = prepared
+        if not self.dry_run:
+            closed = [a for a, st in self._states().items() if st.gripper_closed]
+            if closed:
+                expected = max(_gripper_time(getattr(self.cfg.arms, a).gripper) for a in closed)
+                steps = [GripperStep({a: False for a in closed}, 0.0, expected), *steps]
         if self.dry_run:
             motion: Any = DryRunMotion(self, steps, times, q, type(action).__name__)
         else:

@@ -133,8 +133,11 @@ class _CellMotion:
 
     def _end(self, status: MotionStatus, reason: str) -> MotionStatus:
         self.status, self.reason = status, reason
-        self.cell.sim.world.release_all()
-        self.cell._grips = {a: False for a in ARMS}
+        cell = self.cell
+        cell.sim.world.release_all()
+        # The cloth is let go of, but a stopped arm's gripper stays closed: a close seen
+        # from here on is a new grasp (the next motion opens it first), not this one again.
+        cell._grips = {a: bool(cell.drivers[a].state().gripper_closed) for a in ARMS}
         return status
 
     def cancel(self) -> None:
