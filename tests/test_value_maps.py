@@ -10,6 +10,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import math  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -444,6 +445,48 @@ def test_corrupt_and_foreign_files_are_refused(tmp_path) -> None:
         with pytest.raises(CheckpointError, match=pattern) as err:
             load_checkpoint(path, cfg)
         assert str(path) in str(err.value)
+
+
+def test_device_spelling_is_checked_as_torch_checks_it() -> None:
+    """A tree's ``device`` is checked without importing torch; the spelled-out device
+    types must accept what torch accepts and refuse what it refuses."""
+    import warnings
+
+    from funnels.skills.policies.value_map_config import DEVICE_TYPES, check_device
+
+    def torch_accepts(name: str) -> bool:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # torch warns of its deprecated types
+                torch.device(name)
+            return True
+        except RuntimeError:
+            return False
+
+    names = [*DEVICE_TYPES, *(f"{t}:3" for t in DEVICE_TYPES),
+             "cdua", "gpu", "CUDA", "cuda:", "cuda:-1", "cuda:01", "cuda:0:1", ":0", " cuda", "tpu9"]
+    for name in names:
+        try:
+            check_device(name)
+            ours = True
+        except ValueError:
+            ours = False
+        assert ours == torch_accepts(name), name
+
+
+def test_validating_a_tree_with_a_learned_policy_does_not_import_torch(tmp_path: Path) -> None:
+    """``funnels validate`` is the loop a tree's author runs; torch costs it 3-4 s."""
+    import subprocess
+    import sys
+
+    tree = tmp_path / "t.yaml"
+    tree.write_text("name: t\nroot:\n  canonicalize_align:\n    target: {x: 0.0, y: 0.0, theta: 0.0}\n"
+                    "    policy: {value_maps: {checkpoint: funnel_shirt.pt, alpha: 2}}\n    metrics: \"{f}\"\n")
+    code = ("import sys\nfrom funnels.behaviours.cli import main\n"
+            f"rc = main(['validate', {str(tree)!r}])\nprint('torch' in sys.modules, rc)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.stdout.split()[-2:] == ["False", "2"], proc.stdout + proc.stderr
+    assert "t.yaml:5:13: 'canonicalize_align.policy'" in proc.stderr and "alpha" in proc.stderr, proc.stderr
 
 
 def test_policy_options_from_a_tree() -> None:

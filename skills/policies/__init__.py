@@ -39,6 +39,12 @@ _POLICIES: dict[str, str] = {
 }
 
 
+# Option checks that need not import the policy's module (value_maps': torch, 3-4 s).
+_CHECKS: dict[str, str] = {
+    "value_maps": "funnels.skills.policies.value_map_config:check_options",
+}
+
+
 class PolicySpecError(ValueError):
     """A policy spec names no known policy or gives it bad options."""
 
@@ -47,8 +53,8 @@ def policy_names() -> list[str]:
     return sorted(_POLICIES)
 
 
-def _factory(spec: str | dict[str, Any]) -> tuple[str, Callable[..., Policy], Any]:
-    """(name, factory, options) of a tree's policy spec."""
+def _spec(spec: str | dict[str, Any]) -> tuple[str, Any]:
+    """(name, options) of a tree's policy spec naming a known policy."""
     if isinstance(spec, str):
         name, options = spec, {}
     elif isinstance(spec, dict) and len(spec) == 1:
@@ -58,17 +64,28 @@ def _factory(spec: str | dict[str, Any]) -> tuple[str, Callable[..., Policy], An
         raise PolicySpecError(f"expected a policy name or {{name: {{options}}}}, found {spec!r}")
     if name not in _POLICIES:
         raise PolicySpecError(f"unknown policy '{name}' (known: {', '.join(policy_names())})")
-    module, _, attr = _POLICIES[name].partition(":")
-    return name, getattr(importlib.import_module(module), attr), options
+    return name, options
+
+
+def _load(path: str) -> Any:
+    module, _, attr = path.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def _factory(spec: str | dict[str, Any]) -> tuple[str, Callable[..., Policy], Any]:
+    """(name, factory, options) of a tree's policy spec."""
+    name, options = _spec(spec)
+    return name, _load(_POLICIES[name]), options
 
 
 def check_policy(spec: str | dict[str, Any]) -> None:
     """Refuse a spec :func:`make_policy` would refuse, without building the policy (no
     checkpoint read): for a tree's load and ``funnels validate``."""
-    name, factory, options = _factory(spec)
-    if hasattr(factory, "check_options"):
-        factory.check_options(options)  # type: ignore[attr-defined]
+    name, options = _spec(spec)
+    if name in _CHECKS:
+        _load(_CHECKS[name])(options)
         return
+    factory = _load(_POLICIES[name])
     if not isinstance(options, dict):
         raise PolicySpecError(f"policy '{name}': expected a mapping of options, found {options!r}")
     try:
