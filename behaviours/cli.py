@@ -70,7 +70,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("tree", type=Path)
     p.add_argument("--backend", default="sim", help="sim (default), ur5, ur5-sim (the UR5 backend on a simulated cell), null")
     p.add_argument("--config", type=Path, help="backend config file (YAML)")
-    p.add_argument("--seed", type=int, default=0, help="seed for the backend and random choices")
+    p.add_argument("--seed", type=seed_arg, default=0, help="seed for the backend and random choices")
     p.add_argument("--max-ticks", type=int, default=100_000, help="stop after this many ticks")
     p.add_argument("--tick-period", type=float, default=0.1, help="run-clock seconds an idle tick takes")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
@@ -105,7 +105,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--kind", default="hard", choices=["hard", "easy"])
     g.add_argument("--split", default="test", choices=["train", "test"])
     g.add_argument("--n", type=int, default=20)
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=seed_arg, default=0)
     g.add_argument("--out", type=Path, required=True)
     g.set_defaults(func=cmd_tasks_generate)
 
@@ -228,6 +228,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not _accepts(args.backend, "dry_run"):
             raise BadInput(f"--dry-run: backend '{args.backend}' has no dry run")
         config["dry_run"] = True
+    missing = _required(args.backend) - set(config)
+    if missing:  # before the backend's own TypeError, which names its __init__, not the flag
+        if missing == {"config"}:
+            raise BadInput(f"backend '{args.backend}' needs --config FILE, its robot config "
+                           "(examples/robot.yaml is one to copy)")
+        raise BadInput(f"backend '{args.backend}' needs --config FILE giving {', '.join(sorted(missing))}")
     try:
         backend = make_backend(args.backend, config)
     except KeyError as exc:
@@ -333,6 +339,21 @@ def cmd_tasks_generate(args: argparse.Namespace) -> int:
     path = save_tasks(tasks, args.out)
     print(f"wrote {len(tasks)} tasks to {path}")
     return EXIT_SUCCESS
+
+
+SEED_MAX = 2**32 - 1  # numpy's and pybullet's seeds are unsigned 32-bit
+
+
+def seed_arg(text: str) -> int:
+    """``--seed N``: a whole number 0 .. 2**32 - 1 (an argparse type: numpy refuses others
+    with a traceback deep in the run)."""
+    try:
+        seed = int(text)
+    except ValueError:
+        seed = -1
+    if not 0 <= seed <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"expected a whole number from 0 to {SEED_MAX}, got {text!r}")
+    return seed
 
 
 def task_list(text: str) -> list[int]:
@@ -493,14 +514,18 @@ def train_keypoints_main(argv: list[str]) -> int:
     ap.add_argument("--out", type=Path, required=True, help="checkpoint to write (.pt)")
     ap.add_argument("--samples", type=int, default=200, help="sim configurations (coverage >= 60%%)")
     ap.add_argument("--epochs", type=int, default=40)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=seed_arg, default=0)
     ap.add_argument("--cache", type=Path, help="dataset cache (.npz), reused when present")
     ap.add_argument("--turn-over", type=float, default=0.0,
                     help="share of renders turned back side up (the funnel leaves some shirts so)")
     ap.add_argument("--recolour", type=float, default=0.0, help="share of renders with the cloth's colours changed")
     a = ap.parse_args(argv)
-    from funnels.perception.keypoint_model import Augment, train_keypoints
+    from funnels.perception.keypoint_model import Augment, KeypointError, names_for, train_keypoints
 
+    try:
+        names_for(a.category)
+    except KeypointError as exc:
+        raise BadInput(f"--category: {exc}") from None
     for name, share in (("--turn-over", a.turn_over), ("--recolour", a.recolour)):
         if not 0.0 <= share <= 1.0:
             raise BadInput(f"{name}: expected a share between 0 and 1, got {share}")
@@ -663,6 +688,16 @@ def _parameters(factory: Any) -> set[str] | None:
         return None
     names = {n for n, p in sig.parameters.items() if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
     return names - {"self"}
+
+
+def _required(backend: str) -> set[str]:
+    """The backend's settings that have no default."""
+    try:
+        sig = inspect.signature(_factory(backend))
+    except (TypeError, ValueError, BadInput, ImportError):
+        return set()
+    return {n for n, p in sig.parameters.items()
+            if p.default is p.empty and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD) and n != "self"}
 
 
 def _accepts(backend: str, name: str) -> bool:

@@ -27,7 +27,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from funnels.behaviours.cli import BadInput, detector_list, fold_starts, policy_arg, stdout_closed, task_list
+from funnels.behaviours.cli import BadInput, detector_list, fold_starts, policy_arg, seed_arg, stdout_closed, task_list
 from funnels.robots.sim.primitives import STRETCH_FAULT_PATTERN
 from funnels.skills import evaluate
 from funnels.skills.episode import FOLD_SUCCESS_THRESHOLD
@@ -142,7 +142,7 @@ def main() -> None:
                              "or a comma-separated chain tried in order (learned,template)")
     parser.add_argument("--starts", default=",".join(evaluate.FOLD_STARTS))
     parser.add_argument("--only", type=task_list, help="comma-separated task indices to run instead of the first N (e.g. 5,7,9)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_arg, default=0)
     parser.add_argument("--tasks-dir", type=Path, default=Path("runs/bench_tasks"))
     parser.add_argument("--out", type=Path, default=Path("runs/fold_table"))
     parser.add_argument("--config", type=Path, help="sim settings for every episode (YAML, as `funnels run --config`)")

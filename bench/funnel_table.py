@@ -31,7 +31,7 @@ import sys
 import time
 from pathlib import Path
 
-from funnels.behaviours.cli import BadInput, policy_arg, policy_spec, refling_option
+from funnels.behaviours.cli import BadInput, policy_arg, policy_spec, refling_option, seed_arg
 from funnels.skills import evaluate
 
 PRIMITIVES = ("both", "fling", "pick_place")
@@ -81,7 +81,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--policy", default="expert", type=policy_arg)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_arg, default=0)
     parser.add_argument("--tasks-dir", type=Path, default=Path("runs/bench_tasks"))
     parser.add_argument("--categories", default="shirt,pants,skirt,dress,jumpsuit")
     parser.add_argument("--skip-ablation", action="store_true")

@@ -285,6 +285,24 @@ def test_cli_exit_codes_and_summary(tmp_path: Path, capsys) -> None:
     assert main(["run", str(ok), "--backend", "null", "--no-log", "--set", "1x=2"]) == 2
 
 
+def test_bad_command_line_values_are_one_line_before_any_work(tmp_path: Path, capsys) -> None:
+    ok = write(tmp_path, "name: ok\nroot: {succeed: }\n", "ok.yaml")
+    for seed in ("-1", "4294967296", "x"):  # numpy refuses these deep in a run, with a traceback
+        with pytest.raises(SystemExit) as stop:
+            main(["run", str(ok), "--backend", "null", "--no-log", "--seed", seed])
+        assert stop.value.code == 2
+        assert f"argument --seed: expected a whole number from 0 to 4294967295, got '{seed}'" in capsys.readouterr().err
+    assert main(["run", str(ok), "--backend", "null", "--no-log", "--seed", "4294967295"]) == 0
+    capsys.readouterr()
+    for backend in ("ur5", "ur5-sim"):  # not the backend class's missing-argument TypeError
+        assert main(["run", str(ok), "--backend", backend, "--no-log"]) == 2
+        assert capsys.readouterr().err.strip() == (f"funnels: backend '{backend}' needs --config FILE, its robot "
+                                                   "config (examples/robot.yaml is one to copy)")
+    assert main(["train", "keypoints", "--out", str(tmp_path / "k.pt"), "--category", "socks"]) == 2
+    assert "funnels: --category: no keypoints are defined for category 'socks' (known: shirt," in capsys.readouterr().err
+    assert not (tmp_path / "k.pt").exists()
+
+
 def test_backend_config_errors_point_at_the_line(tmp_path: Path, capsys) -> None:
     ok = write(tmp_path, "name: ok\nroot: {succeed: }\n", "ok.yaml")
     config = write(tmp_path, "tick_period: 0.2\ntick_perod: 3\n", "null.yaml")

@@ -303,7 +303,7 @@ class TrainConfig(BaseModel):
     reachability: bool = True
     device: str = "auto"
     threads: int | None = Field(None, ge=1)
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=2**32 - 1)  # numpy's seeds are unsigned 32-bit
 
     @field_validator("device")
     @classmethod
@@ -1370,6 +1370,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import argparse
     import json
 
+    from funnels.behaviours.cli import seed_arg
     from funnels.behaviours.errors import TreeError
 
     ap = argparse.ArgumentParser(prog="funnels train funnel", description=__doc__.splitlines()[0])
@@ -1378,7 +1379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, help="parallel sim workers on Ray; 0: in this process")
     ap.add_argument("--ray-address", help="join this Ray cluster (default: a local Ray)")
     ap.add_argument("--episodes", type=int, help="override the config's total episodes")
-    ap.add_argument("--seed", type=int, help="override the config's seed (which shirts, which draws)")
+    ap.add_argument("--seed", type=seed_arg, help="override the config's seed (which shirts, which draws)")
     ap.add_argument("--max-episodes", type=int, help="stop after this many episodes in this call")
     ap.add_argument("--time-limit", type=float, help="stop dispatching episodes after this many seconds")
     ap.add_argument("--no-resume", action="store_true", help="refuse to continue an existing checkpoint")
