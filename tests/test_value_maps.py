@@ -347,8 +347,23 @@ def test_act_passes_over_what_the_dry_run_refuses() -> None:
     never: list[object] = []
     capped = ValueMapPolicy(ValueMapConfig.compact(**FAST), max_checks=3)
     offered = capped.act(obs, Pose2D(), feasible=lambda a: never.append(a) or "no")
-    assert never[0] == best and len(never) == 3 and capped.last_info["passed_over"] == 3
-    assert offered not in never  # then the best remaining one, unchecked
+    # The 3 checks, then one for the other primitive's best; then the best remaining one, unchecked.
+    assert never[0] == best and len(never) == 4 and capped.last_info["passed_over"] == 3
+    assert type(never[3]) is not type(never[2]) and capped.last_info["fallback"] is None
+    assert offered not in never
+
+    # Checks spent on one primitive's region (flings the arms cannot do): the other
+    # primitive's best is offered if its dry run passes, not a fourth fling unchecked.
+    kind = type(best)
+    spent: list[object] = []
+    switched = ValueMapPolicy(ValueMapConfig.compact(**FAST), max_checks=3)
+    offered = switched.act(obs, Pose2D(),
+                           feasible=lambda a: spent.append(a) or ("infeasible" if isinstance(a, kind) else None))
+    assert all(isinstance(a, kind) for a in spent[:3])  # the best 3 (seeded): all of that kind
+    assert len(spent) == 4 and offered == spent[3] and not isinstance(offered, kind)
+    assert switched.last_info["fallback"] == ("pick_place" if kind is Fling else "fling")
+    assert ValueMapPolicy(ValueMapConfig.compact(**FAST), max_checks=0).act(
+        obs, Pose2D(), feasible=lambda a: pytest.fail("max_checks 0 runs no dry run")) == best
 
 
 def test_coarse_to_fine_finds_an_optimum_between_coarse_views(policy: ValueMapPolicy) -> None:

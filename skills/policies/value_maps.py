@@ -718,7 +718,9 @@ class ValueMapPolicy:
             over by the dry run: the next-best pixel is usually the refused one's
             neighbour, and was refused the same way (blow-ups, reach).
         max_checks: Dry runs (``feasible``) spent per action before the best remaining
-            one is offered unchecked (the backend's start still checks it).
+            one is offered unchecked (the backend's start still checks it); when all of
+            them are refused, each other primitive's best gets one dry run first and is
+            offered if it passes.
         overrides: With a checkpoint and no ``config``: fields of its stored config to
             change (see :func:`load_checkpoint`).
 
@@ -886,7 +888,7 @@ class ValueMapPolicy:
                 f"{int(np.asarray(mask).sum())} px; grasps must be on the cloth, "
                 f"{self.config.border_px:g} px (at 128) from the view border and reachable")
         action = decode_action(selection, stack, observation, self.config, target)
-        first, passed_over = (selection, action), 0
+        first, passed_over, fallback = (selection, action), 0, None
         while feasible is not None and passed_over < self.max_checks and feasible(action) is not None:
             passed_over += 1
             exclude.add(selection.key)
@@ -896,11 +898,25 @@ class ValueMapPolicy:
                 selection, action = first
                 break
             selection, action = nxt, decode_action(nxt, stack, observation, self.config, target)
+        else:
+            if feasible is not None and 0 < self.max_checks == passed_over:
+                # The checks went on one primitive's best region (flings the arms cannot
+                # do: 24 of the learned fold row's refused actions, session 40): before
+                # offering its next pixel unchecked, one dry run for each other primitive's best.
+                for p in primitives:
+                    alt = None if p == selection.primitive else best([p])
+                    if alt is None:
+                        continue
+                    alt_action = decode_action(alt, stack, observation, self.config, target)
+                    if feasible(alt_action) is None:
+                        selection, action, fallback = alt, alt_action, p
+                        break
         self._issued[action] = selection.key
         while len(self._issued) > 32:  # a refusal streak is short (max_refusals)
             self._issued.popitem(last=False)
         self._log(selection, stack, maps, valid, done, t_views, t_net, time.perf_counter() - t0)
         self.last_info["passed_over"] = passed_over
+        self.last_info["fallback"] = fallback  # the primitive taken when the checks ran out, or None
         return action
 
     @staticmethod
