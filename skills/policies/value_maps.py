@@ -901,8 +901,8 @@ class ValueMapPolicy:
         else:
             if feasible is not None and 0 < self.max_checks == passed_over:
                 # The checks went on one primitive's best region (flings the arms cannot
-                # do: 24 of the learned fold row's refused actions, session 40): before
-                # offering its next pixel unchecked, one dry run for each other primitive's best.
+                # do reached the backend 24 times in the learned fold row, session 40):
+                # before its next pixel goes unchecked, each other primitive's best gets one.
                 for p in primitives:
                     alt = None if p == selection.primitive else best([p])
                     if alt is None:
