@@ -681,23 +681,24 @@ def _factory(backend: str) -> Any:
     return factory
 
 
-def _parameters(factory: Any) -> set[str] | None:
+def _parameters(factory: Any, required: bool = False) -> set[str] | None:
+    """The settings ``factory`` takes by name (``required``: those with no default); None
+    when it has no signature to read."""
     try:
         sig = inspect.signature(factory)
     except (TypeError, ValueError):
         return None
-    names = {n for n, p in sig.parameters.items() if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
+    names = {n for n, p in sig.parameters.items() if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
+             and not (required and p.default is not p.empty)}
     return names - {"self"}
 
 
 def _required(backend: str) -> set[str]:
     """The backend's settings that have no default."""
     try:
-        sig = inspect.signature(_factory(backend))
-    except (TypeError, ValueError, BadInput, ImportError):
+        return _parameters(_factory(backend), required=True) or set()
+    except (BadInput, ImportError):
         return set()
-    return {n for n, p in sig.parameters.items()
-            if p.default is p.empty and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD) and n != "self"}
 
 
 def _accepts(backend: str, name: str) -> bool:
