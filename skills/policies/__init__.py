@@ -41,7 +41,7 @@ _POLICIES: dict[str, str] = {
 
 # Option checks that need not import the policy's module (value_maps': torch, 3-4 s).
 _CHECKS: dict[str, str] = {
-    "value_maps": "funnels.skills.policies.value_map_config:check_options",
+    "value_maps": "funnels.skills.policies.value_map_config:parse_options",
 }
 
 

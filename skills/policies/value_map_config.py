@@ -152,8 +152,8 @@ VARIANTS: dict[str, Callable[..., ValueMapConfig]] = {
 
 
 #: torch's device types (``torch.device`` accepts these, each alone or with ":N"); spelled
-#: out so a tree is checked without importing torch (tests/test_value_map_options.py
-#: checks the two agree).
+#: out so a tree is checked without importing torch (tests/test_value_maps.py checks
+#: the two agree).
 DEVICE_TYPES = ("cpu", "cuda", "mps", "xpu", "hip", "ipu", "hpu", "mtia", "maia", "xla", "lazy", "meta",
                 "vulkan", "ve", "fpga", "opengl", "opencl", "ideep", "privateuseone")
 _DEVICE = re.compile(rf"({'|'.join(DEVICE_TYPES)})(:(0|[1-9][0-9]*))?")
@@ -184,6 +184,9 @@ class ValueMapOptions:
 
 
 def parse_options(options: Mapping[str, Any] | None) -> ValueMapOptions:
+    """A tree's value_maps options, checked short of reading the checkpoint (what a tree's
+    load and ``funnels validate`` refuse): unknown options, bad values, an unknown variant,
+    a checkpoint file that is not there. Raises :class:`PolicySpecError`, one line."""
     from funnels.skills import resolve_checkpoint_path
     from funnels.skills.policies import PolicySpecError
 
@@ -243,10 +246,3 @@ def one_line(exc: ValidationError, prefix: str = "") -> str:
         msg = err["msg"].removeprefix("Value error, ")
         parts.append(f"{loc}: {msg}{found}" if loc else msg)
     return "; ".join(parts)
-
-
-def check_options(options: Mapping[str, Any] | None) -> None:
-    """What :meth:`ValueMapPolicy.from_options` refuses short of reading the checkpoint (a
-    tree's load and ``funnels validate``): unknown options, bad values, an unknown variant,
-    a checkpoint file that is not there. Raises :class:`PolicySpecError`."""
-    parse_options(options)
