@@ -2,7 +2,8 @@
 
 :class:`SimMotion` is the :class:`~funnels.robots.base.Motion` the sim backend returns:
 each ``poll()`` advances the simulation by one fixed slice of simulated time (the tick;
-the poll that ends a refused motion also lets the restored cloth fall to rest), moving the grippers along the plan, closing and opening them on the plan's events, and
+the poll that ends a refused motion also lets the restored cloth fall to rest), moving
+the grippers along the plan, closing and opening them on the plan's events, and
 checking the cloth after every physics step (:class:`ClothMonitor`). After the plan it
 keeps stepping until the cloth has settled (mean vertex speed, not max: self-collision
 jitter keeps the fastest vertex at 0.07-0.45 m/s for ever) or a time cap.
